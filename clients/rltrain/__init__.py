@@ -1,0 +1,59 @@
+"""The rltrain SDK: submit training jobs, follow them live, and act with the trained policy.
+
+    from rltrain import Client
+    client = Client("http://127.0.0.1:8000")
+    job = client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=1000, seed=0)
+    for event in client.events(job.id):
+        ...
+    policy = client.load_policy(job.id)
+    action = policy.act(observation)
+
+Errors are typed (see ``rltrain._errors`` for the tree), all under ``RLTrainError``.
+"""
+
+from rltrain._async_client import AsyncClient
+from rltrain._checkpoint import CheckpointFormatError, read_checkpoint
+from rltrain._client import Client
+from rltrain._errors import (
+    APIError,
+    BadRequest,
+    Conflict,
+    NotFound,
+    PayloadTooLarge,
+    RateLimited,
+    RLTrainError,
+    ServerError,
+    Timeout,
+    TransportError,
+    Unauthorized,
+    ValidationFailed,
+)
+from rltrain._models import Checkpoint, Event, Job, JobPage, Metric
+from rltrain._policy import Policy
+
+__all__ = [
+    "APIError",
+    "AsyncClient",
+    "BadRequest",
+    "Checkpoint",
+    "CheckpointFormatError",
+    "Client",
+    "Conflict",
+    "Event",
+    "Job",
+    "JobPage",
+    "Metric",
+    "NotFound",
+    "PayloadTooLarge",
+    "Policy",
+    "RLTrainError",
+    "RateLimited",
+    "ServerError",
+    "Timeout",
+    "TransportError",
+    "Unauthorized",
+    "ValidationFailed",
+    "read_checkpoint",
+]
+
+__version__ = "0.1.0"

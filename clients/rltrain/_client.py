@@ -1,0 +1,158 @@
+"""The synchronous client."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from rltrain._base import API_PREFIX, BaseClient, metric_params
+from rltrain._errors import Timeout, TransportError
+from rltrain._models import Checkpoint, Event, Job, JobPage, Metric
+
+
+class Client(BaseClient):
+    """Talks to an rltrain server over HTTP and WebSocket.
+
+    ``http_client`` replaces the internal ``httpx.Client`` (for example Starlette's ``TestClient``, to
+    run against an app in-process).
+    """
+
+    def __init__(self, base_url: str | None = None, *, api_key: str | None = None, timeout: float = 30.0,
+                 http_client: httpx.Client | None = None, transport: httpx.BaseTransport | None = None):
+        super().__init__(base_url, api_key)
+        self._http = http_client or httpx.Client(base_url=self.base_url, timeout=timeout, transport=transport)
+        self._http.headers.update(self.headers)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _request(self, method: str, path: str, **kwargs: Any) -> Any:
+        url = path if path.startswith("/healthz") else f"{API_PREFIX}{path}"
+        try:
+            response = self._http.request(method, url, **kwargs)
+        except httpx.TransportError as exc:
+            raise TransportError(f"{method} {url}: {exc}") from exc
+        return self.parse(response)
+
+    def health(self) -> dict[str, Any]:
+        return self._request("GET", "/healthz")
+
+    def submit(self, **fields: Any) -> Job:
+        """Submit a job; takes every field of JobCreate as a keyword argument."""
+        return Job.model_validate(self._request("POST", "/jobs", json=self.submit_body(fields)))
+
+    def get(self, job_id: str) -> Job:
+        return Job.model_validate(self._request("GET", f"/jobs/{job_id}"))
+
+    def list(self, *, status: str | None = None, agent: str | None = None, env: str | None = None,
+             limit: int = 50, cursor: str | None = None) -> JobPage:
+        params = {k: v for k, v in {"status": status, "agent": agent, "env": env, "limit": limit,
+                                     "cursor": cursor}.items() if v is not None}
+        return JobPage.model_validate(self._request("GET", "/jobs", params=params))
+
+    def cancel(self, job_id: str) -> Job:
+        return Job.model_validate(self._request("POST", f"/jobs/{job_id}/cancel"))
+
+    def wait(self, job_id: str, timeout: float = 600.0, poll_interval: float = 1.0) -> Job:
+        """Poll until the job finishes; raise ``Timeout`` after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while True:
+            job = self.get(job_id)
+            if job.is_finished:
+                return job
+            if time.monotonic() >= deadline:
+                raise Timeout(f"job {job_id} still {job.status} after {timeout} s")
+            time.sleep(min(poll_interval, max(deadline - time.monotonic(), 0.01)))
+
+    def metrics(self, job_id: str, *, kind: str | None = None, after: int = 0) -> list[Metric]:
+        """Every metric after ``after`` (all pages)."""
+        out: list[Metric] = []
+        while True:
+            page = self._request("GET", f"/jobs/{job_id}/metrics", params=metric_params(kind, after, 5000))
+            out.extend(Metric.model_validate(m) for m in page["data"])
+            if page["next_after"] is None:
+                return out
+            after = page["next_after"]
+
+    def checkpoints(self, job_id: str) -> list[Checkpoint]:
+        return [Checkpoint.model_validate(c) for c in self._request("GET", f"/jobs/{job_id}/checkpoints")["data"]]
+
+    def download_checkpoint(self, job_id: str, checkpoint: str = "best", path: str | Path | None = None) -> bytes:
+        """The checkpoint's bytes (``best``, ``latest`` or an id), also written to ``path`` if given."""
+        payload = self._request("GET", f"/jobs/{job_id}/checkpoints/{checkpoint}/download")
+        if path is not None:
+            Path(path).write_bytes(payload)
+        return payload
+
+    def load_policy(self, job_id: str, checkpoint: str = "best"):
+        """The trained policy, to act with locally (needs ``rltrain[policy]``: numpy and safetensors)."""
+        from rltrain._policy import Policy
+
+        return Policy.from_bytes(self.download_checkpoint(job_id, checkpoint))
+
+    def predict(self, job_id: str, observations: list[Any], checkpoint: str = "best") -> list[int]:
+        body = {"observations": observations, "checkpoint": checkpoint}
+        return self._request("POST", f"/jobs/{job_id}/predict", json=body)["actions"]
+
+    def policy_table(self, job_id: str) -> dict[str, Any]:
+        return self._request("GET", f"/jobs/{job_id}/policy")
+
+    def agents(self) -> list[dict[str, Any]]:
+        return self._request("GET", "/agents")
+
+    def envs(self) -> list[dict[str, Any]]:
+        return self._request("GET", "/envs")
+
+    def events(self, job_id: str, after: int = 0, *, reconnect: bool = True,
+               max_reconnects: int = 20) -> Iterator[Event]:
+        """The job's events from ``after`` on, live; ends after the terminal status event.
+
+        A dropped connection is reopened from the last ``seq`` seen, so nothing is missed or repeated.
+        """
+        from websockets.exceptions import (
+            ConnectionClosed,
+            ConnectionClosedOK,
+            InvalidHandshake,
+            InvalidStatus,
+        )
+        from websockets.sync.client import connect
+
+        failures = 0
+        while True:
+            try:
+                with connect(self.events_url(job_id, after), additional_headers=self.headers,
+                             open_timeout=10) as ws:
+                    failures = 0
+                    for message in ws:
+                        event = Event.model_validate_json(message)
+                        after = event.seq
+                        yield event
+                        if event.is_terminal:
+                            return
+                    return
+            except ConnectionClosedOK as exc:
+                error = self.not_found_on_close(job_id, exc.rcvd.code if exc.rcvd else None)
+                if error:
+                    raise error from None
+                return
+            except InvalidStatus as exc:
+                raise self.handshake_error(exc.response.status_code, exc.response.body) from None
+            except (ConnectionClosed, InvalidHandshake, OSError) as exc:
+                if isinstance(exc, ConnectionClosed) and exc.rcvd is not None:
+                    error = self.not_found_on_close(job_id, exc.rcvd.code)
+                    if error:
+                        raise error from None
+                failures += 1
+                if not reconnect or failures > max_reconnects:
+                    raise TransportError(f"event stream of {job_id}: {exc}") from exc
+                time.sleep(min(0.2 * 2**failures, 5.0))

@@ -1,0 +1,101 @@
+"""Typed views of the API's JSON. Unknown fields are kept, so a newer server does not break an older SDK."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
+
+TERMINAL_STATUSES = frozenset({"succeeded", "failed", "cancelled"})
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class Progress(_Model):
+    timesteps: int
+    episodes: int
+    fraction: float
+    steps_per_second: float | None = None
+    eta_seconds: float | None = None
+
+
+class Result(_Model):
+    last_eval_return: float | None = None
+    best_eval_return: float | None = None
+    solved: bool = False
+    mean_return_last_100: float | None = None
+
+
+class JobError(_Model):
+    code: str
+    message: str
+
+
+class Job(_Model):
+    """A training job as the server reports it."""
+
+    id: str
+    status: str
+    agent: str
+    env: str
+    env_kwargs: dict[str, Any]
+    hyperparameters: dict[str, Any]
+    seed: int
+    total_timesteps: int | None = None
+    total_episodes: int | None = None
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    attempts: int
+    progress: Progress
+    result: Result
+    error: JobError | None = None
+    name: str | None = None
+    tags: list[str] = []
+    priority: int = 0
+
+    @property
+    def is_finished(self) -> bool:
+        return self.status in TERMINAL_STATUSES
+
+
+class JobPage(_Model):
+    data: list[Job]
+    next_cursor: str | None = None
+
+
+class Metric(_Model):
+    seq: int
+    kind: str
+    timestep: int
+    episode: int
+    values: dict[str, float]
+    time: datetime
+
+
+class Checkpoint(_Model):
+    id: str
+    timestep: int
+    episode: int
+    kind: str
+    eval_return: float | None = None
+    sha256: str
+    size_bytes: int
+    created_at: datetime
+
+
+class Event(_Model):
+    """One message of a job's live event stream."""
+
+    seq: int
+    type: str
+    job_id: str
+    time: datetime
+    data: dict[str, Any]
+
+    @property
+    def is_terminal(self) -> bool:
+        return self.type == "status" and self.data.get("status") in TERMINAL_STATUSES

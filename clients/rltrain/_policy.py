@@ -1,0 +1,104 @@
+"""Acting from a checkpoint with numpy alone: the trained policy without torch or the service.
+
+The checkpoint's ``policy`` spec says how to turn an observation into an action:
+
+* ``q_table``: look the observation's row up (directly, or through per-dimension bin edges) and take
+  the best action;
+* ``mlp_q``: a ReLU network over the (one-hot or flat) observation; take the best action.
+
+Ties go to the lowest action index, as with ``argmax`` during training.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from rltrain._checkpoint import CheckpointFormatError, read_checkpoint
+
+
+class Policy:
+    """A trained policy; ``act(obs)`` returns the greedy action for one observation."""
+
+    def __init__(self, tensors: dict[str, Any], metadata: dict[str, Any]):
+        import numpy as np
+
+        self._np = np
+        self.metadata = metadata
+        self.spec: dict[str, Any] = metadata.get("policy") or {}
+        self.agent: str = metadata.get("agent", "")
+        self.env: str = metadata.get("env", "")
+        kind = self.spec.get("type")
+        if kind == "q_table":
+            self._q_table = np.asarray(tensors["q_table"])
+            obs = self.spec["observation"]
+            self._edges = [np.asarray(e) for e in obs["edges"]] if obs["type"] == "bins" else None
+            self._start = int(obs.get("start", 0))
+        elif kind == "mlp_q":
+            self._layers = [
+                (np.asarray(tensors[f"{name}.weight"], dtype=np.float32),
+                 np.asarray(tensors[f"{name}.bias"], dtype=np.float32))
+                for name in self.spec["layers"]
+            ]
+        else:
+            raise CheckpointFormatError(f"unknown policy type {kind!r}; upgrade the rltrain SDK")
+
+    @classmethod
+    def from_bytes(cls, payload: bytes) -> Policy:
+        """Load a policy from checkpoint bytes (as downloaded)."""
+        checkpoint = read_checkpoint(payload)
+        return cls(checkpoint.tensors, checkpoint.metadata)
+
+    @classmethod
+    def from_file(cls, path: str) -> Policy:
+        """Load a policy from a downloaded checkpoint file."""
+        with open(path, "rb") as f:
+            return cls.from_bytes(f.read())
+
+    @property
+    def table(self) -> Any:
+        """A tabular policy's Q-table, one row per state (``q_table`` policies only)."""
+        if self.spec["type"] != "q_table":
+            raise AttributeError("only q_table policies have a table")
+        return self._q_table
+
+    def _table_row(self, obs: Any) -> int:
+        np = self._np
+        if self._edges is None:
+            return int(obs) - self._start
+        bins = len(self._edges[0]) + 1
+        index = 0
+        for value, edges in zip(np.asarray(obs, dtype=np.float64).reshape(-1), self._edges, strict=True):
+            index = index * bins + int(np.digitize(value, edges))
+        return index
+
+    def _encode(self, observations: Sequence[Any]) -> Any:
+        np = self._np
+        obs_spec = self.spec.get("observation", {"type": "box"})
+        if obs_spec["type"] == "one_hot":
+            index = np.asarray(observations, dtype=np.int64).reshape(-1) - int(obs_spec.get("start", 0))
+            out = np.zeros((index.shape[0], int(obs_spec["n"])), dtype=np.float32)
+            out[np.arange(index.shape[0]), index] = 1.0
+            return out
+        x = np.asarray(observations, dtype=np.float32)
+        return x.reshape(x.shape[0], -1)
+
+    def q_values(self, observations: Sequence[Any]) -> Any:
+        """Action values for a batch of observations, shape (batch, n_actions)."""
+        np = self._np
+        if self.spec["type"] == "q_table":
+            return self._q_table[[self._table_row(o) for o in observations]]
+        x = self._encode(observations)
+        for i, (weight, bias) in enumerate(self._layers):
+            x = x @ weight.T + bias
+            if i < len(self._layers) - 1:
+                x = np.maximum(x, 0.0)
+        return x
+
+    def act_batch(self, observations: Sequence[Any]) -> list[int]:
+        """Greedy actions for a batch of observations."""
+        return [int(a) for a in self._np.argmax(self.q_values(observations), axis=1)]
+
+    def act(self, observation: Any) -> int:
+        """The greedy action for one observation."""
+        return self.act_batch([observation])[0]

@@ -1,0 +1,222 @@
+"""The agent interface and the training context through which the worker drives every agent.
+
+An agent's ``learn(ctx)`` loop calls ``ctx.step()`` once per environment step and
+``ctx.episode_done()`` once per finished episode, and returns when ``ctx.done`` turns true. The context
+runs evaluations and checkpoints when they fall due and asks its ``TrainingHooks`` (the worker's side)
+whether to stop, in the spirit of Stable-Baselines3's callbacks.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from rltrain_service.agents.common import Hyperparameters
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Everything a training run needs, already validated and with defaults resolved."""
+
+    agent: str
+    env: str
+    env_kwargs: dict[str, Any]
+    hyperparameters: dict[str, Any]
+    seed: int
+    total_timesteps: int | None = None
+    total_episodes: int | None = None
+    eval_every_timesteps: int | None = 5000
+    eval_episodes: int = 10
+    stop_on_eval_return: float | None = None
+    solved_return: float | None = None
+    checkpoint_every_timesteps: int | None = None
+
+
+class TrainingHooks(Protocol):
+    """What the worker offers a training run. Agents never see this directly."""
+
+    def metric(self, kind: str, timestep: int, episode: int, values: dict[str, float]) -> None: ...
+
+    def checkpoint(self, kind: str, timestep: int, episode: int, eval_return: float | None,
+                   tensors: dict[str, np.ndarray], metadata: dict[str, Any]) -> None: ...
+
+    def progress(self, timestep: int, episode: int) -> None: ...
+
+    def should_stop(self) -> bool: ...
+
+
+@dataclass
+class TrainingResult:
+    timesteps: int
+    episodes: int
+    last_eval_return: float | None
+    best_eval_return: float | None
+    solved: bool
+    mean_return_last_100: float | None
+    stopped: bool
+
+
+class Agent(ABC):
+    """Base of all agents. Subclasses set the class attributes and implement the abstract methods."""
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+    paper: ClassVar[str]
+    Hyperparameters: ClassVar[type[Hyperparameters]]
+    #: Tuned defaults per environment id, applied under the user's own values.
+    env_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
+    observation_spaces: ClassVar[tuple[str, ...]]
+    action_spaces: ClassVar[tuple[str, ...]]
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space,
+                 hyperparameters: Hyperparameters, seed: int):
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.hp = hyperparameters
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+
+    @classmethod
+    def unsupported_reason(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
+        """Why this agent cannot train on these spaces, or None when it can."""
+        obs_kind, act_kind = type(observation_space).__name__, type(action_space).__name__
+        if obs_kind not in cls.observation_spaces:
+            return f"agent '{cls.name}' needs a {' or '.join(cls.observation_spaces)} observation space, not {obs_kind}"
+        if act_kind not in cls.action_spaces:
+            return f"agent '{cls.name}' needs a {' or '.join(cls.action_spaces)} action space, not {act_kind}"
+        return None
+
+    @classmethod
+    def check_hyperparameters(cls, hp: Hyperparameters, observation_space: gym.Space) -> None:
+        """Raise ``ValueError`` naming a field when values conflict with the environment. Default: none."""
+        return None
+
+    @abstractmethod
+    def learn(self, ctx: TrainingContext) -> None:
+        """Train until ``ctx.done``."""
+
+    @abstractmethod
+    def predict(self, observations: np.ndarray) -> np.ndarray:
+        """Greedy (deterministic) actions for a batch of raw observations."""
+
+    @abstractmethod
+    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """The portable policy: its tensors and the JSON spec the SDK's ``Policy`` acts from."""
+
+    @abstractmethod
+    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
+        """Restore what ``policy_tensors`` saved."""
+
+
+class TrainingContext:
+    """Counts steps and episodes, runs evaluations and checkpoints when due, and says when to stop."""
+
+    _POLL_SECONDS = 0.05
+
+    def __init__(self, config: TrainingConfig, hooks: TrainingHooks, make_env: Callable[[], gym.Env],
+                 evaluate: Callable[[], tuple[float, float, float]],
+                 save_checkpoint: Callable[[str, float | None], None]):
+        self.config = config
+        self.hooks = hooks
+        self.make_env = make_env
+        self._evaluate = evaluate
+        self._save_checkpoint = save_checkpoint
+        self.timesteps = 0
+        self.episodes = 0
+        self.recent_returns: deque[float] = deque(maxlen=100)
+        self.last_eval_return: float | None = None
+        self.best_eval_return: float | None = None
+        self.solved = False
+        self.stop_requested = False
+        self._next_eval = config.eval_every_timesteps or 0
+        self._next_checkpoint = config.checkpoint_every_timesteps or 0
+        self._last_poll = time.monotonic()
+        self._sps_mark = (time.monotonic(), 0)
+        self._evaluated_at = -1
+
+    @property
+    def budget_used(self) -> float:
+        """The fraction of the job's budget spent so far, in [0, 1]."""
+        c = self.config
+        used = 0.0
+        if c.total_timesteps:
+            used = max(used, self.timesteps / c.total_timesteps)
+        if c.total_episodes:
+            used = max(used, self.episodes / c.total_episodes)
+        return min(used, 1.0)
+
+    @property
+    def done(self) -> bool:
+        return self.stop_requested or self.solved or self.budget_used >= 1.0
+
+    def step(self, n: int = 1) -> None:
+        """Record ``n`` environment steps; evaluate, checkpoint and poll for a stop when due."""
+        self.timesteps += n
+        c = self.config
+        if c.eval_every_timesteps and self.timesteps >= self._next_eval:
+            while self._next_eval <= self.timesteps:
+                self._next_eval += c.eval_every_timesteps
+            self.evaluate()
+        if c.checkpoint_every_timesteps and self.timesteps >= self._next_checkpoint:
+            while self._next_checkpoint <= self.timesteps:
+                self._next_checkpoint += c.checkpoint_every_timesteps
+            self._save_checkpoint("periodic", None)
+        now = time.monotonic()
+        if now - self._last_poll >= self._POLL_SECONDS:
+            self._last_poll = now
+            self.hooks.progress(self.timesteps, self.episodes)
+            if self.hooks.should_stop():
+                self.stop_requested = True
+
+    def episode_done(self, episode_return: float, length: int, **values: float) -> None:
+        """Record one finished training episode and its metrics."""
+        self.episodes += 1
+        self.recent_returns.append(float(episode_return))
+        self.hooks.metric("episode", self.timesteps, self.episodes,
+                          {"return": float(episode_return), "length": float(length), **values})
+
+    def log_train(self, **values: float) -> None:
+        """Record periodic training statistics; steps per second is added here."""
+        now = time.monotonic()
+        mark_time, mark_steps = self._sps_mark
+        if now > mark_time:
+            values["steps_per_second"] = (self.timesteps - mark_steps) / (now - mark_time)
+        self._sps_mark = (now, self.timesteps)
+        self.hooks.metric("train", self.timesteps, self.episodes, {k: float(v) for k, v in values.items()})
+
+    def evaluate(self) -> None:
+        """Evaluate the greedy policy now; a new best is checkpointed as ``best``."""
+        if self._evaluated_at == self.timesteps:
+            return
+        self._evaluated_at = self.timesteps
+        mean, std, length = self._evaluate()
+        self.last_eval_return = mean
+        self.hooks.metric("eval", self.timesteps, self.episodes,
+                          {"eval_return_mean": mean, "eval_return_std": std, "eval_length_mean": length})
+        if self.best_eval_return is None or mean > self.best_eval_return:
+            self.best_eval_return = mean
+            self._save_checkpoint("best", mean)
+        target = self.config.stop_on_eval_return
+        if target is not None and mean >= target:
+            self.solved = True
+
+    def result(self) -> TrainingResult:
+        c = self.config
+        threshold = c.stop_on_eval_return if c.stop_on_eval_return is not None else c.solved_return
+        solved = threshold is not None and self.best_eval_return is not None and self.best_eval_return >= threshold
+        return TrainingResult(
+            timesteps=self.timesteps,
+            episodes=self.episodes,
+            last_eval_return=self.last_eval_return,
+            best_eval_return=self.best_eval_return,
+            solved=solved,
+            mean_return_last_100=float(np.mean(self.recent_returns)) if self.recent_returns else None,
+            stopped=self.stop_requested,
+        )

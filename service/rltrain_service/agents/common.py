@@ -1,0 +1,139 @@
+"""Pieces every agent shares: hyperparameter bases, observation encoding, the replay buffer, evaluation."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from pydantic import BaseModel, ConfigDict, Field
+
+from rltrain_service.agents.schedules import EpsilonSchedule
+
+
+class Hyperparameters(BaseModel):
+    """Base of every agent's hyperparameters: typed, bounded, unknown keys and NaN refused."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+class ExplorationHyperparameters(Hyperparameters):
+    """Epsilon-greedy exploration with one of the seed's three schedules."""
+
+    exploration_schedule: Literal["linear", "exponential", "step"] = Field(
+        "exponential", description="How epsilon decays: linear over the budget, or per episode."
+    )
+    exploration_initial_eps: float = Field(1.0, ge=0.0, le=1.0, description="Epsilon at the start.")
+    exploration_final_eps: float = Field(0.01, ge=0.0, le=1.0, description="Epsilon never falls below this.")
+    exploration_fraction: float = Field(
+        1.0, gt=0.0, le=1.0, description="linear: the fraction of the budget over which epsilon decays."
+    )
+    exploration_decay: float = Field(
+        0.995, gt=0.0, le=1.0, description="exponential: epsilon is multiplied by this after every episode."
+    )
+    exploration_drop_rate: float = Field(0.5, gt=0.0, le=1.0, description="step: the factor of each drop.")
+    exploration_drop_every: int = Field(200, ge=1, le=1_000_000, description="step: episodes between drops.")
+
+    def epsilon_schedule(self) -> EpsilonSchedule:
+        return EpsilonSchedule(
+            kind=self.exploration_schedule,
+            start=self.exploration_initial_eps,
+            end=self.exploration_final_eps,
+            fraction=self.exploration_fraction,
+            decay_rate=self.exploration_decay,
+            drop_rate=self.exploration_drop_rate,
+            drop_every=self.exploration_drop_every,
+        )
+
+
+def flat_obs_dim(space: gym.Space) -> int:
+    """Input width of a network for this observation space (Discrete is one-hot encoded)."""
+    if isinstance(space, spaces.Discrete):
+        return int(space.n)
+    return int(np.prod(space.shape))
+
+
+def encode_observations(space: gym.Space, observations: np.ndarray) -> np.ndarray:
+    """A batch of raw observations as a float32 matrix, one row each (Discrete: one-hot)."""
+    if isinstance(space, spaces.Discrete):
+        index = np.asarray(observations, dtype=np.int64).reshape(-1) - int(space.start)
+        out = np.zeros((index.shape[0], int(space.n)), dtype=np.float32)
+        out[np.arange(index.shape[0]), index] = 1.0
+        return out
+    obs = np.asarray(observations, dtype=np.float32)
+    return obs.reshape(obs.shape[0], -1)
+
+
+class ReplayBatch(NamedTuple):
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_observations: np.ndarray
+    terminated: np.ndarray
+
+
+class ReplayBuffer:
+    """A fixed-size ring buffer of transitions, sampled uniformly.
+
+    It stores ``terminated``, not ``done``: a transition cut off by a time limit still bootstraps from
+    its next state, and only a real terminal state has no future value.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, rng: np.random.Generator):
+        self.capacity = capacity
+        self.observations = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.next_observations = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.actions = np.zeros(capacity, dtype=np.int64)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=np.float32)
+        self.position = 0
+        self.size = 0
+        self._rng = rng
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
+        i = self.position
+        self.observations[i] = obs
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.next_observations[i] = next_obs
+        self.terminated[i] = float(terminated)
+        self.position = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int) -> ReplayBatch:
+        idx = self._rng.integers(0, self.size, size=batch_size)
+        return ReplayBatch(
+            self.observations[idx],
+            self.actions[idx],
+            self.rewards[idx],
+            self.next_observations[idx],
+            self.terminated[idx],
+        )
+
+
+def evaluate_policy(
+    act: Callable[[np.ndarray], np.ndarray], env: gym.Env, episodes: int, seed: int
+) -> tuple[float, float, float]:
+    """Run ``episodes`` episodes with a deterministic policy; return (mean return, std, mean length).
+
+    ``act`` maps a batch of raw observations to a batch of actions. The environment is reseeded from
+    ``seed`` so that every evaluation of a job sees the same starting states.
+    """
+    returns, lengths = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, length, done = 0.0, 0, False
+        while not done:
+            action = act(np.asarray(obs)[None])[0]
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            length += 1
+            done = terminated or truncated
+        returns.append(total)
+        lengths.append(length)
+    return float(np.mean(returns)), float(np.std(returns)), float(np.mean(lengths))

@@ -1,0 +1,185 @@
+"""Deep Q-Network (Mnih et al., 2015, https://www.nature.com/articles/nature14236).
+
+A network Q(s, .) trained on minibatches from a replay buffer towards
+    y = r + gamma * (1 - terminated) * max_a' Q_target(s', a')
+with a separate target network copied (or polyak-averaged) from the online one. ``terminated`` and not
+``done`` gates the bootstrap: a time-limit truncation still has future value. Options from later work:
+double DQN (van Hasselt et al., 2016, https://arxiv.org/abs/1509.06461), Huber loss and gradient clipping.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import Field
+
+from rltrain_service.agents.base import Agent, TrainingContext
+from rltrain_service.agents.common import (
+    ExplorationHyperparameters,
+    ReplayBuffer,
+    encode_observations,
+    flat_obs_dim,
+)
+from rltrain_service.agents.networks import export_mlp, import_mlp, mlp
+
+
+class DQNHyperparameters(ExplorationHyperparameters):
+    exploration_schedule: Literal["linear", "exponential", "step"] = Field(
+        "linear", description="How epsilon decays: linear over the budget, or per episode."
+    )
+    exploration_final_eps: float = Field(0.04, ge=0.0, le=1.0, description="Epsilon never falls below this.")
+    exploration_fraction: float = Field(
+        0.16, gt=0.0, le=1.0, description="linear: the fraction of the budget over which epsilon decays."
+    )
+    learning_rate: float = Field(2.3e-3, gt=0.0, le=1.0, description="Adam step size.")
+    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount factor.")
+    buffer_size: int = Field(100_000, ge=1, le=10_000_000, description="Replay buffer capacity, transitions.")
+    learning_starts: int = Field(1000, ge=0, le=10_000_000, description="Env steps before the first update.")
+    batch_size: int = Field(64, ge=1, le=8192, description="Transitions per gradient step.")
+    train_freq: int = Field(256, ge=1, le=100_000, description="Env steps between training rounds.")
+    gradient_steps: int = Field(128, ge=1, le=10_000, description="Gradient steps per training round.")
+    target_update_interval: int = Field(
+        10, ge=1, le=1_000_000, description="Env steps between target network updates."
+    )
+    tau: float = Field(1.0, gt=0.0, le=1.0, description="Target update: 1 copies, less is a polyak average.")
+    double_q: bool = Field(False, description="Double DQN: the online net picks a', the target net scores it.")
+    loss: Literal["huber", "mse"] = Field("huber", description="TD loss.")
+    max_grad_norm: float = Field(10.0, gt=0.0, le=1e6, description="Clip the gradient's global norm to this.")
+    hidden_sizes: list[int] = Field(
+        [256, 256], min_length=1, max_length=8, description="Widths of the hidden layers."
+    )
+    log_interval: int = Field(1000, ge=1, le=1_000_000, description="Env steps between training metrics.")
+
+
+class DQN(Agent):
+    """DQN with replay buffer and target network, for Box or Discrete observations and Discrete actions."""
+
+    name = "dqn"
+    description = "Deep Q-Network: replay buffer, target network, epsilon-greedy; double DQN optional."
+    paper = "https://www.nature.com/articles/nature14236"
+    Hyperparameters = DQNHyperparameters
+    observation_spaces = ("Box", "Discrete")
+    action_spaces = ("Discrete",)
+    hp: DQNHyperparameters
+
+    @classmethod
+    def check_hyperparameters(cls, hp: DQNHyperparameters, observation_space) -> None:
+        if any(h < 1 or h > 4096 for h in hp.hidden_sizes):
+            raise ValueError("hidden_sizes: every width must be between 1 and 4096")
+
+    def __init__(self, observation_space, action_space, hyperparameters, seed):
+        super().__init__(observation_space, action_space, hyperparameters, seed)
+        torch.manual_seed(seed)
+        self.obs_dim = flat_obs_dim(observation_space)
+        self.n_actions = int(action_space.n)
+        self.q_net = mlp(self.obs_dim, self.hp.hidden_sizes, self.n_actions)
+        self.target_net = mlp(self.obs_dim, self.hp.hidden_sizes, self.n_actions)
+        self.target_net.load_state_dict(self.q_net.state_dict())
+        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=self.hp.learning_rate)
+
+    def _encode(self, observations: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(encode_observations(self.observation_space, observations))
+
+    def predict(self, observations: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.q_net(self._encode(observations)).argmax(dim=1).numpy()
+
+    def _train_step(self, buffer: ReplayBuffer) -> tuple[float, float]:
+        hp = self.hp
+        batch = buffer.sample(hp.batch_size)
+        obs = torch.from_numpy(batch.observations)
+        next_obs = torch.from_numpy(batch.next_observations)
+        actions = torch.from_numpy(batch.actions)
+        rewards = torch.from_numpy(batch.rewards)
+        terminated = torch.from_numpy(batch.terminated)
+        with torch.no_grad():
+            next_q_target = self.target_net(next_obs)
+            if hp.double_q:
+                next_actions = self.q_net(next_obs).argmax(dim=1, keepdim=True)
+                next_q = next_q_target.gather(1, next_actions).squeeze(1)
+            else:
+                next_q = next_q_target.max(dim=1).values
+            td_target = rewards + hp.gamma * (1.0 - terminated) * next_q
+        q_values = self.q_net(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
+        if hp.loss == "huber":
+            td_loss = F.smooth_l1_loss(q_values, td_target)
+        else:
+            td_loss = F.mse_loss(q_values, td_target)
+        self.optimizer.zero_grad()
+        td_loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.q_net.parameters(), hp.max_grad_norm)
+        self.optimizer.step()
+        return float(td_loss.detach()), float(q_values.detach().mean())
+
+    def _update_target(self) -> None:
+        with torch.no_grad():
+            if self.hp.tau >= 1.0:
+                self.target_net.load_state_dict(self.q_net.state_dict())
+                return
+            for target, online in zip(self.target_net.parameters(), self.q_net.parameters(), strict=True):
+                target.mul_(1.0 - self.hp.tau).add_(online, alpha=self.hp.tau)
+
+    def learn(self, ctx: TrainingContext) -> None:
+        hp, rng = self.hp, self.rng
+        schedule = hp.epsilon_schedule()
+        buffer = ReplayBuffer(hp.buffer_size, self.obs_dim, rng)
+        env = ctx.make_env()
+        env.action_space.seed(self.seed)
+        raw_obs, _ = env.reset(seed=self.seed)
+        obs = encode_observations(self.observation_space, np.asarray(raw_obs)[None])[0]
+        episode_return, length = 0.0, 0
+        losses: list[float] = []
+        q_means: list[float] = []
+        while not ctx.done:
+            epsilon = schedule.value(ctx.episodes, ctx.budget_used)
+            if rng.random() < epsilon:
+                action = int(rng.integers(self.n_actions))
+            else:
+                with torch.no_grad():
+                    action = int(self.q_net(torch.from_numpy(obs)).argmax())
+            raw_next, reward, terminated, truncated, _ = env.step(action)
+            next_obs = encode_observations(self.observation_space, np.asarray(raw_next)[None])[0]
+            buffer.add(obs, action, float(reward), next_obs, terminated)
+            obs = next_obs
+            episode_return += float(reward)
+            length += 1
+            ctx.step()
+            t = ctx.timesteps
+            if t > hp.learning_starts and t % hp.train_freq == 0:
+                for _ in range(hp.gradient_steps):
+                    loss, q_mean = self._train_step(buffer)
+                    losses.append(loss)
+                    q_means.append(q_mean)
+            if t % hp.target_update_interval == 0:
+                self._update_target()
+            if t % hp.log_interval == 0 and losses:
+                ctx.log_train(loss=float(np.mean(losses)), q_mean=float(np.mean(q_means)), epsilon=epsilon)
+                losses.clear()
+                q_means.clear()
+            if terminated or truncated:
+                ctx.episode_done(episode_return, length, epsilon=epsilon)
+                raw_obs, _ = env.reset()
+                obs = encode_observations(self.observation_space, np.asarray(raw_obs)[None])[0]
+                episode_return, length = 0.0, 0
+        env.close()
+
+    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        tensors, layers = export_mlp(self.q_net, "q_net")
+        target, _ = export_mlp(self.target_net, "target_net")
+        tensors.update(target)
+        observation: dict[str, Any] = {"type": "box"}
+        if self.observation_space.__class__.__name__ == "Discrete":
+            observation = {"type": "one_hot", "n": self.obs_dim, "start": int(self.observation_space.start)}
+        spec = {"type": "mlp_q", "layers": layers, "activation": "relu", "observation": observation,
+                "n_actions": self.n_actions}
+        return tensors, spec
+
+    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
+        import_mlp(self.q_net, "q_net", tensors)
+        if "target_net.0.weight" in tensors:
+            import_mlp(self.target_net, "target_net", tensors)
+        else:
+            self.target_net.load_state_dict(self.q_net.state_dict())

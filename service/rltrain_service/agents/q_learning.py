@@ -1,0 +1,144 @@
+"""Tabular Q-learning (Watkins & Dayan, 1992, https://doi.org/10.1007/BF00992698).
+
+Q(s, a) <- Q(s, a) + alpha * [r + gamma * max_a' Q(s', a') - Q(s, a)], with epsilon-greedy exploration.
+A terminal s' has no future value; a time-limit truncation still bootstraps from s'. Continuous
+observations (CartPole) are discretised as in the seed document: each dimension is cut at
+``np.linspace(low, high, bins)`` and ``np.digitize`` gives its bin, so each dimension has ``bins + 1`` cells.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from pydantic import Field
+
+from rltrain_service.agents.base import Agent, TrainingContext
+from rltrain_service.agents.common import ExplorationHyperparameters
+
+MAX_TABLE_STATES = 2_000_000
+
+
+class QLearningHyperparameters(ExplorationHyperparameters):
+    learning_rate: float = Field(0.1, gt=0.0, le=1.0, description="alpha, the step size of the TD update.")
+    gamma: float = Field(0.95, ge=0.0, le=1.0, description="Discount factor.")
+    bins: int = Field(10, ge=1, le=100, description="Box observations: cut points per dimension (bins + 1 cells).")
+    obs_low: list[float] | None = Field(
+        None, max_length=64, description="Box observations: lowest cut point per dimension (default: the space's)."
+    )
+    obs_high: list[float] | None = Field(
+        None, max_length=64, description="Box observations: highest cut point per dimension (default: the space's)."
+    )
+
+
+class QLearning(Agent):
+    """Tabular Q-learning on discrete observations, or on continuous ones through binning."""
+
+    name = "q_learning"
+    description = "Tabular Q-learning with epsilon-greedy exploration; binning for Box observations."
+    paper = "https://doi.org/10.1007/BF00992698"
+    Hyperparameters = QLearningHyperparameters
+    observation_spaces = ("Discrete", "Box")
+    action_spaces = ("Discrete",)
+    env_defaults = {
+        "CartPole-v1": {
+            "gamma": 0.99,
+            "exploration_decay": 0.9995,
+            "obs_low": [-2.4, -3.0, -0.21, -3.0],
+            "obs_high": [2.4, 3.0, 0.21, 3.0],
+        },
+    }
+    hp: QLearningHyperparameters
+
+    @classmethod
+    def check_hyperparameters(cls, hp: QLearningHyperparameters, observation_space: gym.Space) -> None:
+        if not isinstance(observation_space, spaces.Box):
+            return
+        dims = int(np.prod(observation_space.shape))
+        for name in ("obs_low", "obs_high"):
+            given = getattr(hp, name)
+            if given is not None and len(given) != dims:
+                raise ValueError(f"{name}: needs {dims} values, one per observation dimension, got {len(given)}")
+            if given is None:
+                bound = observation_space.low if name == "obs_low" else observation_space.high
+                if not np.all(np.isfinite(bound)):
+                    raise ValueError(f"{name}: the observation space is unbounded; give {dims} finite values")
+        low, high = cls._bounds(hp, observation_space)
+        if np.any(low >= high):
+            raise ValueError("obs_low: every value must be below the matching obs_high")
+        if (hp.bins + 1) ** dims > MAX_TABLE_STATES:
+            raise ValueError(f"bins: ({hp.bins} + 1) ** {dims} cells exceed the limit of {MAX_TABLE_STATES} states")
+
+    @staticmethod
+    def _bounds(hp: QLearningHyperparameters, space: spaces.Box) -> tuple[np.ndarray, np.ndarray]:
+        low = np.asarray(hp.obs_low if hp.obs_low is not None else space.low.flatten(), dtype=np.float64)
+        high = np.asarray(hp.obs_high if hp.obs_high is not None else space.high.flatten(), dtype=np.float64)
+        return low, high
+
+    def __init__(self, observation_space, action_space, hyperparameters, seed):
+        super().__init__(observation_space, action_space, hyperparameters, seed)
+        self.n_actions = int(action_space.n)
+        if isinstance(observation_space, spaces.Discrete):
+            self.edges: list[np.ndarray] | None = None
+            self.n_states = int(observation_space.n)
+        else:
+            low, high = self._bounds(self.hp, observation_space)
+            self.edges = [np.linspace(lo, hi, self.hp.bins) for lo, hi in zip(low, high, strict=True)]
+            self.n_states = (self.hp.bins + 1) ** len(self.edges)
+        self.q_table = np.zeros((self.n_states, self.n_actions), dtype=np.float64)
+
+    def state_index(self, obs: Any) -> int:
+        """The table row of one raw observation."""
+        if self.edges is None:
+            return int(obs) - int(self.observation_space.start)
+        index = 0
+        flat = np.asarray(obs, dtype=np.float64).reshape(-1)
+        for value, edges in zip(flat, self.edges, strict=True):
+            index = index * (self.hp.bins + 1) + int(np.digitize(value, edges))
+        return index
+
+    def predict(self, observations: np.ndarray) -> np.ndarray:
+        rows = [self.state_index(obs) for obs in observations]
+        return np.argmax(self.q_table[rows], axis=1)
+
+    def learn(self, ctx: TrainingContext) -> None:
+        hp, q, rng = self.hp, self.q_table, self.rng
+        schedule = hp.epsilon_schedule()
+        env = ctx.make_env()
+        env.action_space.seed(self.seed)
+        obs, _ = env.reset(seed=self.seed)
+        while not ctx.done:
+            epsilon = schedule.value(ctx.episodes, ctx.budget_used)
+            state = self.state_index(obs)
+            episode_return, length, done = 0.0, 0, False
+            while not done and not ctx.done:
+                if rng.random() < epsilon:
+                    action = int(rng.integers(self.n_actions))
+                else:
+                    action = int(np.argmax(q[state]))
+                obs, reward, terminated, truncated, _ = env.step(action)
+                next_state = self.state_index(obs)
+                future = 0.0 if terminated else hp.gamma * q[next_state].max()
+                q[state, action] += hp.learning_rate * (reward + future - q[state, action])
+                state = next_state
+                episode_return += float(reward)
+                length += 1
+                done = terminated or truncated
+                ctx.step()
+            if done:
+                ctx.episode_done(episode_return, length, epsilon=epsilon)
+                obs, _ = env.reset()
+        env.close()
+
+    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        spec: dict[str, Any] = {"type": "q_table", "n_actions": self.n_actions}
+        if self.edges is None:
+            spec["observation"] = {"type": "discrete", "start": int(self.observation_space.start)}
+        else:
+            spec["observation"] = {"type": "bins", "edges": [e.tolist() for e in self.edges]}
+        return {"q_table": self.q_table.copy()}, spec
+
+    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
+        self.q_table = np.array(tensors["q_table"], dtype=np.float64)

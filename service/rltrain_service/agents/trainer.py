@@ -1,0 +1,94 @@
+"""One training run from a ``TrainingConfig``: build the environments and the agent, learn, evaluate,
+checkpoint. The worker calls ``run_training`` with its hooks; tests call it with in-memory hooks."""
+
+from __future__ import annotations
+
+import platform
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from rltrain_service import __version__
+from rltrain_service.agents.base import Agent, TrainingConfig, TrainingContext, TrainingHooks, TrainingResult
+from rltrain_service.agents.common import evaluate_policy
+from rltrain_service.agents.registry import get_agent_class
+from rltrain_service.envs.catalog import get_env_entry
+
+# Evaluation starts from its own seeds, far from the training env's, so the two never share episodes.
+EVAL_SEED_OFFSET = 1_000_003
+
+
+def library_versions() -> dict[str, str]:
+    return {
+        "rltrain": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gym.__version__,
+    }
+
+
+def seed_everything(seed: int) -> None:
+    """Seed the global generators that torch and numpy code may reach for."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def build_agent(config: TrainingConfig) -> Agent:
+    """The agent a config describes, freshly initialised from its seed."""
+    cls = get_agent_class(config.agent)
+    entry = get_env_entry(config.env)
+    env = entry.make(config.env_kwargs)
+    try:
+        hp = cls.Hyperparameters.model_validate(config.hyperparameters)
+        return cls(env.observation_space, env.action_space, hp, config.seed)
+    finally:
+        env.close()
+
+
+def checkpoint_metadata(config: TrainingConfig, agent: Agent, policy_spec: dict[str, Any],
+                        timestep: int, episode: int, kind: str, eval_return: float | None) -> dict[str, Any]:
+    return {
+        "agent": config.agent,
+        "env": config.env,
+        "env_kwargs": config.env_kwargs,
+        "hyperparameters": config.hyperparameters,
+        "seed": config.seed,
+        "timestep": timestep,
+        "episode": episode,
+        "kind": kind,
+        "eval_return": eval_return,
+        "policy": policy_spec,
+        "versions": library_versions(),
+    }
+
+
+def run_training(config: TrainingConfig, hooks: TrainingHooks) -> TrainingResult:
+    """Train to the end of the budget, a solved evaluation, or a stop request; return the outcome."""
+    seed_everything(config.seed)
+    entry = get_env_entry(config.env)
+    agent = build_agent(config)
+    eval_env = entry.make(config.env_kwargs)
+    ctx: TrainingContext
+
+    def evaluate() -> tuple[float, float, float]:
+        return evaluate_policy(agent.predict, eval_env, config.eval_episodes, config.seed + EVAL_SEED_OFFSET)
+
+    def save(kind: str, eval_return: float | None) -> None:
+        tensors, spec = agent.policy_tensors()
+        metadata = checkpoint_metadata(config, agent, spec, ctx.timesteps, ctx.episodes, kind, eval_return)
+        hooks.checkpoint(kind, ctx.timesteps, ctx.episodes, eval_return, tensors, metadata)
+
+    ctx = TrainingContext(config, hooks, lambda: entry.make(config.env_kwargs), evaluate, save)
+    try:
+        agent.learn(ctx)
+        if not ctx.stop_requested:
+            if config.eval_every_timesteps:
+                ctx.evaluate()
+            save("final", ctx.last_eval_return)
+    finally:
+        eval_env.close()
+    hooks.progress(ctx.timesteps, ctx.episodes)
+    return ctx.result()

@@ -1,0 +1,1 @@
+"""The HTTP and WebSocket API. It validates, queues and reads; it never trains."""

@@ -1,0 +1,47 @@
+"""``create_app(settings)``: the FastAPI application. The engine is built in the lifespan."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, FastAPI
+
+from rltrain_service import __version__
+from rltrain_service.api.errors import BodySizeLimit, install_error_handlers
+from rltrain_service.api.routes import catalog, checkpoints, events, jobs
+from rltrain_service.db.engine import Database
+from rltrain_service.schemas import Health
+from rltrain_service.settings import Settings, load_plugins
+
+API_PREFIX = "/api/v1"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    load_plugins(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.db = Database(settings.resolved_database_url())
+        try:
+            yield
+        finally:
+            app.state.db.dispose()
+
+    app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan,
+                  description="Submit reinforcement-learning training jobs, follow them live, fetch the policy.")
+    app.state.settings = settings
+    install_error_handlers(app)
+
+    api = APIRouter(prefix=API_PREFIX)
+    for module in (jobs, checkpoints, catalog, events):
+        api.include_router(module.router)
+    app.include_router(api)
+
+    @app.get("/healthz", response_model=Health, tags=["health"])
+    def healthz() -> dict:
+        return {"status": "ok"}
+
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    return app

@@ -1,0 +1,103 @@
+"""Checkpoints of a job, and acting with them: download, predict, and the tabular policy."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Response
+from gymnasium import spaces
+from rltrain._policy import Policy
+
+from rltrain_service.api.deps import DatabaseDep, SettingsDep
+from rltrain_service.envs.catalog import env_spaces
+from rltrain_service.envs.gridworld import ACTION_NAMES
+from rltrain_service.errors import Conflict, ValidationFailed
+from rltrain_service.jobs import store
+from rltrain_service.jobs.views import checkpoint_public
+from rltrain_service.schemas import CheckpointsPublic, PolicyTable, PredictRequest, PredictResponse
+
+router = APIRouter(prefix="/jobs/{job_id}", tags=["checkpoints"])
+
+
+@lru_cache(maxsize=64)
+def _policy(checkpoint_id: str, sha256: str, payload: bytes) -> Policy:
+    return Policy.from_bytes(payload)
+
+
+def load_policy(db, job_id: str, ref: str) -> tuple[str, Policy]:
+    checkpoint = store.get_checkpoint(db, job_id, ref)
+    payload = store.verify_payload(checkpoint)
+    return checkpoint.id, _policy(checkpoint.id, checkpoint.sha256, payload)
+
+
+@router.get("/checkpoints", response_model=CheckpointsPublic)
+def list_checkpoints(job_id: str, db: DatabaseDep) -> dict:
+    return {"data": [checkpoint_public(c) for c in store.list_checkpoints(db, job_id)]}
+
+
+@router.get(
+    "/checkpoints/{checkpoint_id}/download",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}, "description": "The checkpoint file."}},
+)
+def download_checkpoint(job_id: str, checkpoint_id: str, db: DatabaseDep) -> Response:
+    """The checkpoint file (safetensors with JSON metadata); ``checkpoint_id`` may be ``best`` or ``latest``."""
+    checkpoint = store.get_checkpoint(db, job_id, checkpoint_id)
+    payload = store.verify_payload(checkpoint)
+    headers = {
+        "Content-Disposition": f'attachment; filename="{job_id}-{checkpoint.id}.safetensors"',
+        "X-Checkpoint-Id": checkpoint.id,
+        "X-Checkpoint-Sha256": checkpoint.sha256,
+    }
+    return Response(payload, media_type="application/octet-stream", headers=headers)
+
+
+def _check_observation(space: spaces.Space, obs: Any, index: int) -> Any:
+    where = ["observations", index]
+    if isinstance(space, spaces.Discrete):
+        if isinstance(obs, bool) or not isinstance(obs, int):
+            raise ValidationFailed.at(where, f"expected an integer observation, got {type(obs).__name__}")
+        if not space.start <= obs < space.start + space.n:
+            raise ValidationFailed.at(where, f"{obs} is outside {space}")
+        return obs
+    try:
+        array = np.asarray(obs, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValidationFailed.at(where, "expected a list of numbers") from None
+    if array.shape != space.shape:
+        raise ValidationFailed.at(where, f"expected shape {list(space.shape)}, got {list(array.shape)}")
+    if not np.all(np.isfinite(array)):
+        raise ValidationFailed.at(where, "observations must be finite numbers")
+    return array
+
+
+@router.post("/predict", response_model=PredictResponse)
+def predict(job_id: str, body: PredictRequest, db: DatabaseDep, settings: SettingsDep) -> dict:
+    """Greedy actions of a checkpoint's policy for a batch of observations."""
+    if len(body.observations) > settings.max_predict_observations:
+        raise ValidationFailed.at(["observations"], f"at most {settings.max_predict_observations} per request")
+    job = store.get_job(db, job_id)
+    observation_space, _ = env_spaces(job.env, job.env_kwargs)
+    observations = [_check_observation(observation_space, o, i) for i, o in enumerate(body.observations)]
+    checkpoint_id, policy = load_policy(db, job_id, body.checkpoint)
+    return {"actions": policy.act_batch(observations), "checkpoint_id": checkpoint_id}
+
+
+@router.get("/policy", response_model=PolicyTable)
+def tabular_policy(job_id: str, db: DatabaseDep, checkpoint: str = "best") -> dict:
+    """A tabular agent's Q-table and greedy action per state; GridWorld also as a grid of action names."""
+    job = store.get_job(db, job_id)
+    checkpoint_id, policy = load_policy(db, job_id, checkpoint)
+    if policy.spec.get("type") != "q_table":
+        raise Conflict(f"agent '{job.agent}' is not tabular; use POST /jobs/{job_id}/predict instead")
+    table = np.asarray(policy.table)
+    greedy = [int(a) for a in table.argmax(axis=1)]
+    grid = None
+    if job.env == "GridWorld-v0":
+        size = int(job.env_kwargs.get("size", 4))
+        grid = [["goal" if (r, c) == (size - 1, size - 1) else ACTION_NAMES[greedy[r * size + c]]
+                 for c in range(size)] for r in range(size)]
+    return {"checkpoint_id": checkpoint_id, "q_values": table.tolist(), "greedy_actions": greedy, "grid": grid}
+

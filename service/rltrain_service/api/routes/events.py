@@ -1,0 +1,77 @@
+"""``WS /api/v1/jobs/{id}/events?after=SEQ``: the job's event log, replayed then followed live.
+
+Events come from the database (workers are other processes), polled every ``events_poll_interval``.
+Training never waits on a subscriber: workers write events in batches whoever listens, and each
+socket reads at its own pace. After the terminal status event the socket closes with code 1000.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi.concurrency import run_in_threadpool
+from pydantic_core import to_jsonable_python
+
+from rltrain_service.db.engine import Database
+from rltrain_service.errors import NotFound
+from rltrain_service.jobs.events import event_public, events_after
+from rltrain_service.jobs.status import JobStatus
+from rltrain_service.jobs.store import get_job
+
+router = APIRouter(tags=["events"])
+
+PAGE = 500
+CLOSE_NOT_FOUND = 4404
+
+
+def _is_terminal_status(event: dict) -> bool:
+    return event["type"] == "status" and JobStatus(event["data"]["status"]).is_terminal()
+
+
+@router.websocket("/jobs/{job_id}/events")
+async def job_events(websocket: WebSocket, job_id: str, after: int = 0) -> None:
+    db: Database = websocket.app.state.db
+    interval: float = websocket.app.state.settings.events_poll_interval
+    try:
+        await run_in_threadpool(get_job, db, job_id)
+    except NotFound:
+        # Accept first so the client sees a close code, not a bare handshake failure.
+        await websocket.accept()
+        await websocket.close(code=CLOSE_NOT_FOUND, reason="job not found")
+        return
+    await websocket.accept()
+    closed = asyncio.Event()
+
+    async def watch_for_disconnect() -> None:
+        try:
+            while True:
+                await websocket.receive_text()
+        except (WebSocketDisconnect, RuntimeError):
+            closed.set()
+
+    watcher = asyncio.create_task(watch_for_disconnect())
+    last = max(after, 0)
+
+    def fetch(since: int) -> list[dict]:
+        with db.read() as session:
+            return [event_public(e) for e in events_after(session, job_id, since, PAGE)]
+
+    try:
+        while not closed.is_set():
+            events = await run_in_threadpool(fetch, last)
+            for event in events:
+                await websocket.send_json(to_jsonable_python(event))
+                last = event["seq"]
+                if _is_terminal_status(event):
+                    await websocket.close(code=1000)
+                    return
+            if len(events) < PAGE:
+                try:
+                    await asyncio.wait_for(closed.wait(), timeout=interval)
+                except TimeoutError:
+                    pass
+    except (WebSocketDisconnect, RuntimeError):
+        return
+    finally:
+        watcher.cancel()

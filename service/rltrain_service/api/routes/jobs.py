@@ -1,0 +1,72 @@
+"""Jobs: submit, list, read, cancel, and their metrics."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Response
+
+from rltrain_service.api.deps import DatabaseDep, SettingsDep
+from rltrain_service.db.models import Event
+from rltrain_service.errors import ValidationFailed
+from rltrain_service.jobs import store
+from rltrain_service.jobs.events import events_after, metric_public
+from rltrain_service.jobs.spec import resolve_job
+from rltrain_service.jobs.views import job_public
+from rltrain_service.schemas import JobCreate, JobPublic, JobsPublic, MetricsPublic
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+StatusFilter = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+@router.post("", status_code=201, response_model=JobPublic)
+def create_job(spec: JobCreate, db: DatabaseDep, settings: SettingsDep, response: Response) -> dict:
+    """Validate and queue a training job."""
+    job = store.create_job(db, spec, resolve_job(spec, settings))
+    response.headers["Location"] = f"/api/v1/jobs/{job.id}"
+    return job_public(job)
+
+
+@router.get("", response_model=JobsPublic)
+def list_jobs(
+    db: DatabaseDep,
+    status: StatusFilter | None = None,
+    agent: Annotated[str | None, Query(max_length=64)] = None,
+    env: Annotated[str | None, Query(max_length=64)] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    cursor: Annotated[str | None, Query(max_length=200)] = None,
+) -> dict:
+    """Jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
+    jobs, next_cursor = store.list_jobs(db, status=status, agent=agent, env=env, limit=limit, cursor=cursor)
+    return {"data": [job_public(j) for j in jobs], "next_cursor": next_cursor}
+
+
+@router.get("/{job_id}", response_model=JobPublic)
+def get_job(job_id: str, db: DatabaseDep) -> dict:
+    return job_public(store.get_job(db, job_id))
+
+
+@router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic)
+def cancel_job(job_id: str, db: DatabaseDep) -> dict:
+    """Cancel a job: a queued one at once, a running one within about a second. A finished one: 409."""
+    return job_public(store.request_cancel(db, job_id))
+
+
+@router.get("/{job_id}/metrics", response_model=MetricsPublic)
+def get_metrics(
+    job_id: str,
+    db: DatabaseDep,
+    after: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=5000)] = 1000,
+    kind: Literal["episode", "train", "eval"] | None = None,
+) -> dict:
+    """Metrics with ``seq`` greater than ``after``; continue from ``next_after`` until it is null."""
+    store.get_job(db, job_id)
+    with db.read() as session:
+        events: list[Event] = events_after(session, job_id, after, limit + 1, type_="metric", kind=kind)
+    if after >= 2**63:
+        raise ValidationFailed.at(["after"], "too large")
+    page = events[:limit]
+    next_after = page[-1].seq if len(events) > limit else None
+    return {"data": [metric_public(e) for e in page], "next_after": next_after}

@@ -1,0 +1,1 @@
+"""Storage: SQLAlchemy models, the engine with its SQLite settings, and migrations."""

@@ -1,0 +1,142 @@
+"""SQLAlchemy models: jobs, their event log (status changes, metrics, checkpoints, logs) and checkpoints.
+
+Checkpoint payloads live in the database too, so one SQLite file holds the whole state.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, deferred, mapped_column
+
+# SQLite only autoincrements an INTEGER PRIMARY KEY; PostgreSQL gets a 64-bit key.
+BigPK = BigInteger().with_variant(Integer(), "sqlite")
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """Timezone-aware UTC datetimes on every backend (SQLite stores them naive)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is None:
+            return None
+        value = value.astimezone(UTC)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Job(Base):
+    __tablename__ = "jobs"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    id: Mapped[str] = mapped_column(String(40), unique=True)
+    status: Mapped[str] = mapped_column(String(16))
+    agent: Mapped[str] = mapped_column(String(64))
+    env: Mapped[str] = mapped_column(String(64))
+    env_kwargs: Mapped[dict[str, Any]] = mapped_column(JSON)
+    hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSON)
+    seed: Mapped[int] = mapped_column(BigInteger)
+    total_timesteps: Mapped[int | None] = mapped_column(BigInteger)
+    total_episodes: Mapped[int | None] = mapped_column(BigInteger)
+    eval_every_timesteps: Mapped[int | None] = mapped_column(BigInteger)
+    eval_episodes: Mapped[int] = mapped_column(Integer)
+    stop_on_eval_return: Mapped[float | None] = mapped_column(Float)
+    solved_return: Mapped[float | None] = mapped_column(Float)
+    checkpoint_every_timesteps: Mapped[int | None] = mapped_column(BigInteger)
+    checkpoint_keep_last: Mapped[int] = mapped_column(Integer)
+    name: Mapped[str | None] = mapped_column(String(200))
+    tags: Mapped[list[str]] = mapped_column(JSON)
+    priority: Mapped[int] = mapped_column(Integer)
+
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+
+    worker_id: Mapped[str | None] = mapped_column(String(200))
+    lease_token: Mapped[str | None] = mapped_column(String(64))
+    lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+
+    progress_timesteps: Mapped[int] = mapped_column(BigInteger, default=0)
+    progress_episodes: Mapped[int] = mapped_column(BigInteger, default=0)
+    steps_per_second: Mapped[float | None] = mapped_column(Float)
+    progress_updated_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    last_eval_return: Mapped[float | None] = mapped_column(Float)
+    best_eval_return: Mapped[float | None] = mapped_column(Float)
+    solved: Mapped[bool] = mapped_column(Boolean, default=False)
+    mean_return_last_100: Mapped[float | None] = mapped_column(Float)
+    error_code: Mapped[str | None] = mapped_column(String(64))
+    error_message: Mapped[str | None] = mapped_column(Text)
+
+    last_seq: Mapped[int] = mapped_column(BigInteger, default=0)
+
+    __table_args__ = (Index("ix_jobs_queue", "status", "priority", "pk"),)
+
+
+class Event(Base):
+    """One entry of a job's event log; ``seq`` is strictly increasing per job."""
+
+    __tablename__ = "events"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    seq: Mapped[int] = mapped_column(BigInteger)
+    type: Mapped[str] = mapped_column(String(16))
+    kind: Mapped[str | None] = mapped_column(String(16))
+    timestep: Mapped[int | None] = mapped_column(BigInteger)
+    episode: Mapped[int | None] = mapped_column(BigInteger)
+    time: Mapped[datetime] = mapped_column(UTCDateTime)
+    data: Mapped[dict[str, Any]] = mapped_column(JSON)
+
+    __table_args__ = (
+        UniqueConstraint("job_id", "seq", name="uq_events_job_seq"),
+        Index("ix_events_job_type_seq", "job_id", "type", "seq"),
+    )
+
+
+class Checkpoint(Base):
+    __tablename__ = "checkpoints"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    id: Mapped[str] = mapped_column(String(40), unique=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    timestep: Mapped[int] = mapped_column(BigInteger)
+    episode: Mapped[int] = mapped_column(BigInteger)
+    eval_return: Mapped[float | None] = mapped_column(Float)
+    sha256: Mapped[str] = mapped_column(String(64))
+    size_bytes: Mapped[int] = mapped_column(BigInteger)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    payload: Mapped[bytes] = deferred(mapped_column(LargeBinary))

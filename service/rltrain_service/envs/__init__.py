@@ -1,0 +1,1 @@
+"""Environments: the seed's GridWorld and the allow-list of Gymnasium ids jobs may use."""

@@ -1,0 +1,69 @@
+"""A job's event log: status changes, metrics, checkpoints and log lines, in one strictly increasing
+``seq`` per job. Sequence numbers come from ``jobs.last_seq``, bumped in the same transaction that
+inserts the events, so concurrent writers (API, worker) never share or skip a number."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from pydantic_core import to_jsonable_python
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from rltrain_service.db.models import Event, Job, utcnow
+
+
+@dataclass(frozen=True)
+class NewEvent:
+    type: str
+    data: dict[str, Any]
+    kind: str | None = None
+    timestep: int | None = None
+    episode: int | None = None
+    time: datetime | None = None
+
+
+def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
+    """Insert events with the job's next sequence numbers; return the last one."""
+    if not events:
+        return 0
+    last = session.execute(
+        update(Job).where(Job.id == job_id).values(last_seq=Job.last_seq + len(events)).returning(Job.last_seq)
+    ).scalar_one()
+    first = last - len(events) + 1
+    now = utcnow()
+    session.add_all(
+        Event(job_id=job_id, seq=first + i, type=e.type, kind=e.kind, timestep=e.timestep, episode=e.episode,
+              time=e.time or now, data=to_jsonable_python(e.data))
+        for i, e in enumerate(events)
+    )
+    return last
+
+
+def metric_public(event: Event) -> dict[str, Any]:
+    return {
+        "seq": event.seq,
+        "kind": event.kind,
+        "timestep": event.timestep,
+        "episode": event.episode,
+        "values": event.data["values"],
+        "time": event.time,
+    }
+
+
+def event_public(event: Event) -> dict[str, Any]:
+    """The WebSocket message for one stored event."""
+    data = metric_public(event) if event.type == "metric" else event.data
+    return {"seq": event.seq, "type": event.type, "job_id": event.job_id, "time": event.time, "data": data}
+
+
+def events_after(session: Session, job_id: str, after: int, limit: int,
+                 type_: str | None = None, kind: str | None = None) -> list[Event]:
+    query = select(Event).where(Event.job_id == job_id, Event.seq > after)
+    if type_ is not None:
+        query = query.where(Event.type == type_)
+    if kind is not None:
+        query = query.where(Event.kind == kind)
+    return list(session.scalars(query.order_by(Event.seq).limit(limit)))

@@ -1,0 +1,154 @@
+"""The queue as workers see it: claim a job, heartbeat it, write its progress, finish or release it.
+
+A claim is atomic: on PostgreSQL ``SELECT ... FOR UPDATE SKIP LOCKED``, on SQLite the write lock that
+``BEGIN IMMEDIATE`` takes. Each claim gets a fresh ``lease_token``; every later write checks it, so a
+worker that lost its claim cannot touch the job (``LeaseLost``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import delete, select
+
+from rltrain_service.db.engine import Database
+from rltrain_service.db.models import Checkpoint, Job, utcnow
+from rltrain_service.jobs.events import NewEvent, append_events
+from rltrain_service.jobs.status import JobStatus, check_transition
+from rltrain_service.jobs.views import checkpoint_public, status_event_data
+
+
+class LeaseLost(Exception):
+    """The job is no longer this worker's: it was released, re-claimed, or deleted."""
+
+
+@dataclass(frozen=True)
+class Claim:
+    job_id: str
+    lease_token: str
+    attempt: int
+
+
+def claim_next_job(db: Database, worker_id: str, lease_seconds: float) -> Claim | None:
+    """Take the highest-priority, oldest queued job, or return None when the queue is empty."""
+    with db.write() as session:
+        job = session.scalars(
+            select(Job)
+            .where(Job.status == JobStatus.QUEUED)
+            .order_by(Job.priority.desc(), Job.pk)
+            .limit(1)
+            .with_for_update(skip_locked=True)
+        ).first()
+        if job is None:
+            return None
+        check_transition(job.status, JobStatus.RUNNING)
+        now = utcnow()
+        job.status = JobStatus.RUNNING
+        job.attempts += 1
+        job.worker_id = worker_id
+        job.lease_token = secrets.token_hex(16)
+        job.lease_expires_at = now + timedelta(seconds=lease_seconds)
+        job.heartbeat_at = now
+        job.started_at = job.started_at or now
+        session.flush()
+        append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+        return Claim(job.id, job.lease_token, job.attempts)
+
+
+def _held_job(session, claim: Claim) -> Job:
+    job = session.scalars(
+        select(Job).where(Job.id == claim.job_id, Job.lease_token == claim.lease_token).with_for_update()
+    ).first()
+    if job is None or job.status != JobStatus.RUNNING:
+        raise LeaseLost(claim.job_id)
+    return job
+
+
+def load_claimed_job(db: Database, claim: Claim) -> Job:
+    with db.read() as session:
+        job = session.scalar(select(Job).where(Job.id == claim.job_id))
+    if job is None or job.lease_token != claim.lease_token:
+        raise LeaseLost(claim.job_id)
+    return job
+
+
+def heartbeat(db: Database, claim: Claim, lease_seconds: float) -> bool:
+    """Extend the lease; return whether a cancel was requested."""
+    with db.write() as session:
+        job = _held_job(session, claim)
+        now = utcnow()
+        job.heartbeat_at = now
+        job.lease_expires_at = now + timedelta(seconds=lease_seconds)
+        return job.cancel_requested
+
+
+def record_progress(db: Database, claim: Claim, events: list[NewEvent], timesteps: int, episodes: int,
+                    steps_per_second: float | None, result: dict[str, Any]) -> None:
+    """Write a batch of metric events and the job's progress in one transaction."""
+    with db.write() as session:
+        job = _held_job(session, claim)
+        append_events(session, job.id, events)
+        job.progress_timesteps = timesteps
+        job.progress_episodes = episodes
+        if steps_per_second is not None:
+            job.steps_per_second = steps_per_second
+        job.progress_updated_at = utcnow()
+        for key, value in result.items():
+            setattr(job, key, value)
+
+
+def save_checkpoint(db: Database, claim: Claim, *, kind: str, timestep: int, episode: int,
+                    eval_return: float | None, payload: bytes, keep_last: int,
+                    pending: list[NewEvent]) -> Checkpoint:
+    """Store a checkpoint (with the metrics written before it) and prune old ones, atomically.
+
+    Kept: the ``keep_last`` newest periodic checkpoints, the newest best, and every final.
+    """
+    with db.write() as session:
+        job = _held_job(session, claim)
+        append_events(session, job.id, pending)
+        checkpoint = Checkpoint(
+            id=f"ckpt_{secrets.token_hex(8)}", job_id=job.id, kind=kind, timestep=timestep, episode=episode,
+            eval_return=eval_return, sha256=hashlib.sha256(payload).hexdigest(), size_bytes=len(payload),
+            created_at=utcnow(), payload=payload,
+        )
+        session.add(checkpoint)
+        session.flush()
+        keep = keep_last if kind == "periodic" else 1
+        if kind in ("periodic", "best"):
+            stale = session.scalars(
+                select(Checkpoint.pk).where(Checkpoint.job_id == job.id, Checkpoint.kind == kind)
+                .order_by(Checkpoint.pk.desc()).offset(keep)
+            ).all()
+            if stale:
+                session.execute(delete(Checkpoint).where(Checkpoint.pk.in_(stale)))
+        append_events(session, job.id, [NewEvent("checkpoint", checkpoint_public(checkpoint))])
+        return checkpoint
+
+
+def finish_job(db: Database, claim: Claim, status: JobStatus, *, error_code: str | None = None,
+               error_message: str | None = None, pending: list[NewEvent] | None = None) -> None:
+    """Move the job to a terminal status (or back to queued), with the terminal status event last."""
+    with db.write() as session:
+        job = _held_job(session, claim)
+        check_transition(job.status, status)
+        append_events(session, job.id, pending or [])
+        job.status = status
+        job.lease_token = None
+        job.lease_expires_at = None
+        job.worker_id = None
+        if status.is_terminal():
+            job.finished_at = utcnow()
+            job.error_code = error_code
+            job.error_message = error_message[:4000] if error_message else None
+        session.flush()
+        append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+
+
+def add_log(db: Database, job_id: str, level: str, message: str) -> None:
+    with db.write() as session:
+        append_events(session, job_id, [NewEvent("log", {"level": level, "message": message[:4000]})])

@@ -1,0 +1,88 @@
+"""How stored rows look from outside: the JobPublic and CheckpointPublic dictionaries."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rltrain_service.db.models import Checkpoint, Job
+
+
+def job_progress(job: Job) -> dict[str, Any]:
+    fractions = []
+    if job.total_timesteps:
+        fractions.append(job.progress_timesteps / job.total_timesteps)
+    if job.total_episodes:
+        fractions.append(job.progress_episodes / job.total_episodes)
+    fraction = min(max(fractions, default=0.0), 1.0)
+    if job.status == "succeeded":
+        fraction = 1.0
+    eta = None
+    running = job.status == "running"
+    if running and job.total_timesteps and job.steps_per_second:
+        eta = max(job.total_timesteps - job.progress_timesteps, 0) / job.steps_per_second
+    elif running and job.started_at and job.progress_updated_at and fraction > 0:
+        elapsed = (job.progress_updated_at - job.started_at).total_seconds()
+        eta = elapsed * (1 - fraction) / fraction
+    return {
+        "timesteps": job.progress_timesteps,
+        "episodes": job.progress_episodes,
+        "fraction": fraction,
+        "steps_per_second": job.steps_per_second,
+        "eta_seconds": eta,
+    }
+
+
+def job_error(job: Job) -> dict[str, str] | None:
+    if job.error_code is None:
+        return None
+    return {"code": job.error_code, "message": job.error_message or ""}
+
+
+def job_public(job: Job) -> dict[str, Any]:
+    return {
+        "id": job.id,
+        "status": job.status,
+        "agent": job.agent,
+        "env": job.env,
+        "env_kwargs": job.env_kwargs,
+        "hyperparameters": job.hyperparameters,
+        "seed": job.seed,
+        "total_timesteps": job.total_timesteps,
+        "total_episodes": job.total_episodes,
+        "eval": {"every_timesteps": job.eval_every_timesteps, "episodes": job.eval_episodes},
+        "stop_on_eval_return": job.stop_on_eval_return,
+        "checkpoint": {"every_timesteps": job.checkpoint_every_timesteps, "keep_last": job.checkpoint_keep_last},
+        "name": job.name,
+        "tags": job.tags,
+        "priority": job.priority,
+        "created_at": job.created_at,
+        "started_at": job.started_at,
+        "finished_at": job.finished_at,
+        "attempts": job.attempts,
+        "cancel_requested": job.cancel_requested,
+        "progress": job_progress(job),
+        "result": {
+            "last_eval_return": job.last_eval_return,
+            "best_eval_return": job.best_eval_return,
+            "solved": job.solved,
+            "mean_return_last_100": job.mean_return_last_100,
+        },
+        "error": job_error(job),
+    }
+
+
+def status_event_data(job: Job) -> dict[str, Any]:
+    return {"status": job.status, "error": job_error(job), "attempts": job.attempts, "progress": job_progress(job)}
+
+
+def checkpoint_public(checkpoint: Checkpoint) -> dict[str, Any]:
+    return {
+        "id": checkpoint.id,
+        "timestep": checkpoint.timestep,
+        "episode": checkpoint.episode,
+        "kind": checkpoint.kind,
+        "eval_return": checkpoint.eval_return,
+        "sha256": checkpoint.sha256,
+        "size_bytes": checkpoint.size_bytes,
+        "created_at": checkpoint.created_at,
+    }

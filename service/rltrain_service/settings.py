@@ -1,0 +1,52 @@
+"""Settings, from ``RLTRAIN_*`` environment variables (and CLI flags where the CLI offers them)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Every interval and limit of the service. Nothing here is read at import time."""
+
+    model_config = SettingsConfigDict(env_prefix="RLTRAIN_", extra="ignore")
+
+    data_dir: Path = Field(Path("./rltrain-data"), description="Where the SQLite database lives.")
+    database_url: str | None = Field(
+        None,
+        description="SQLAlchemy URL; default sqlite:///<data_dir>/rltrain.db; postgresql+psycopg://... to scale out.",
+    )
+    host: str = "127.0.0.1"
+    port: int = 8000
+    workers: int = Field(2, ge=0, le=256, description="Worker processes `rltrain serve` starts.")
+
+    poll_interval: float = Field(0.5, gt=0, description="Seconds an idle worker waits between queue polls.")
+    heartbeat_interval: float = Field(0.5, gt=0, description="Seconds between a worker's heartbeats.")
+    lease_seconds: float = Field(30.0, gt=0, description="A claim expires this long after the last heartbeat.")
+    metrics_flush_interval: float = Field(0.5, gt=0, description="Seconds between batched metric writes.")
+    events_poll_interval: float = Field(0.2, gt=0, description="Seconds between WebSocket polls for new events.")
+    torch_threads: int = Field(1, ge=1, le=256, description="Torch intra-op threads per worker process.")
+
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest request body accepted.")
+    max_total_timesteps: int = Field(10_000_000, ge=1)
+    max_total_episodes: int = Field(1_000_000, ge=1)
+    max_predict_observations: int = Field(1024, ge=1)
+
+    plugins: list[str] = Field(
+        default_factory=list, description="Modules imported at start-up that may register agents."
+    )
+
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'rltrain.db').resolve()}"
+
+
+def load_plugins(settings: Settings) -> None:
+    """Import the operator's plugin modules (settings only; never a user's string)."""
+    import importlib
+
+    for module in settings.plugins:
+        importlib.import_module(module)

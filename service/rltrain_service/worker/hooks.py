@@ -1,0 +1,83 @@
+"""The worker's side of ``TrainingHooks``: metrics batched into the database, checkpoints stored,
+the stop flag that cancel, shutdown or a lost lease raise."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+from rltrain._checkpoint import write_checkpoint
+
+from rltrain_service.db.engine import Database
+from rltrain_service.jobs.events import NewEvent
+from rltrain_service.jobs.queue import Claim, record_progress, save_checkpoint
+
+MAX_BATCH = 500
+
+
+class JobHooks:
+    """Buffers metrics and flushes them with the job's progress every ``flush_interval`` seconds."""
+
+    def __init__(self, db: Database, claim: Claim, flush_interval: float, keep_last: int,
+                 stop: threading.Event):
+        self.db = db
+        self.claim = claim
+        self.flush_interval = flush_interval
+        self.keep_last = keep_last
+        self.stop = stop
+        self.pending: list[NewEvent] = []
+        self.timesteps = 0
+        self.episodes = 0
+        self.steps_per_second: float | None = None
+        self.result: dict[str, Any] = {}
+        self._recent: list[float] = []
+        self._last_flush = time.monotonic()
+        self._rate_mark = (time.monotonic(), 0)
+
+    def metric(self, kind: str, timestep: int, episode: int, values: dict[str, float]) -> None:
+        self.pending.append(NewEvent("metric", {"values": values}, kind=kind, timestep=timestep, episode=episode))
+        if kind == "eval":
+            mean = values["eval_return_mean"]
+            self.result["last_eval_return"] = mean
+            best = self.result.get("best_eval_return")
+            self.result["best_eval_return"] = mean if best is None else max(best, mean)
+        elif kind == "episode":
+            self._recent.append(values["return"])
+            self._recent = self._recent[-100:]
+            self.result["mean_return_last_100"] = float(np.mean(self._recent))
+        if len(self.pending) >= MAX_BATCH:
+            self.flush()
+
+    def progress(self, timestep: int, episode: int) -> None:
+        self.timesteps, self.episodes = timestep, episode
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_interval:
+            self.flush()
+
+    def should_stop(self) -> bool:
+        return self.stop.is_set()
+
+    def flush(self) -> None:
+        now = time.monotonic()
+        mark_time, mark_steps = self._rate_mark
+        if now - mark_time >= 0.5 or (self.steps_per_second is None and now > mark_time):
+            self.steps_per_second = (self.timesteps - mark_steps) / (now - mark_time)
+            self._rate_mark = (now, self.timesteps)
+        record_progress(self.db, self.claim, self.pending, self.timesteps, self.episodes, self.steps_per_second,
+                        self.result)
+        self.pending = []
+        self._last_flush = now
+
+    def checkpoint(self, kind: str, timestep: int, episode: int, eval_return: float | None,
+                   tensors: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
+        payload = write_checkpoint(tensors, metadata)
+        save_checkpoint(self.db, self.claim, kind=kind, timestep=timestep, episode=episode,
+                        eval_return=eval_return, payload=payload, keep_last=self.keep_last,
+                        pending=self.pending)
+        self.pending = []
+
+    def take_pending(self) -> list[NewEvent]:
+        pending, self.pending = self.pending, []
+        return pending

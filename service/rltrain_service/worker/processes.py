@@ -1,0 +1,89 @@
+"""Worker processes: start N, replace any that dies, stop them all on shutdown.
+
+Each worker is a separate OS process (``spawn``, so no state is inherited from the API process) that
+finds jobs only through the database.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import signal
+import threading
+import time
+from typing import Any
+
+from rltrain_service.settings import Settings, load_plugins
+
+log = logging.getLogger("rltrain.workers")
+
+
+def worker_process_main(settings_data: dict[str, Any], name: str) -> None:
+    """Entry point of one worker process."""
+    import torch
+
+    from rltrain_service.worker.runner import Worker
+
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    settings = Settings(**settings_data)
+    torch.set_num_threads(settings.torch_threads)
+    load_plugins(settings)
+    shutdown = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: shutdown.set())
+    Worker(settings, shutdown).run()
+
+
+class WorkerPool:
+    """N worker processes, supervised: one that exits while the pool runs is replaced."""
+
+    def __init__(self, settings: Settings, count: int):
+        self.settings = settings
+        self.count = count
+        self._ctx = mp.get_context("spawn")
+        self._processes: list[mp.process.BaseProcess] = []
+        self._stopping = threading.Event()
+        self._supervisor: threading.Thread | None = None
+        self._started = 0
+
+    def _spawn(self) -> mp.process.BaseProcess:
+        self._started += 1
+        name = f"worker-{self._started}"
+        process = self._ctx.Process(target=worker_process_main, args=(self.settings.model_dump(mode="json"), name),
+                                    name=name)
+        process.start()
+        return process
+
+    def start(self) -> None:
+        self._processes = [self._spawn() for _ in range(self.count)]
+        self._supervisor = threading.Thread(target=self._supervise, daemon=True, name="worker-supervisor")
+        self._supervisor.start()
+
+    def _supervise(self) -> None:
+        while not self._stopping.wait(1.0):
+            for i, process in enumerate(self._processes):
+                if not process.is_alive() and not self._stopping.is_set():
+                    log.warning("%s exited with code %s; starting a replacement", process.name, process.exitcode)
+                    self._processes[i] = self._spawn()
+
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self._processes if p.pid is not None]
+
+    def stop(self, timeout: float = 25.0) -> None:
+        """Ask every worker to stop (their running jobs go back to the queue) and wait for them."""
+        self._stopping.set()
+        for process in self._processes:
+            if process.is_alive() and process.pid:
+                process.terminate()
+        deadline = time.monotonic() + timeout
+        for process in self._processes:
+            process.join(max(deadline - time.monotonic(), 0.1))
+            if process.is_alive():
+                log.warning("%s did not stop in time; killing it", process.name)
+                process.kill()
+                process.join(1.0)
+
+    def wait(self) -> None:
+        """Block until stop() is called (from a signal handler)."""
+        self._stopping.wait()
