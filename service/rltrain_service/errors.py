@@ -59,6 +59,8 @@ def describe_pydantic_errors(errors: list[dict[str, Any]], prefix: list[str | in
         msg = err.get("msg", "invalid")
         if err.get("type") == "extra_forbidden":
             msg = "unknown field"
+        elif err.get("type") == "json_invalid":
+            loc, msg = ["body"], f"invalid JSON ({msg})"
         where = ".".join(str(p) for p in loc) or "body"
         detail.append({"loc": loc, "msg": msg, "type": err.get("type")})
         parts.append(f"{where}: {msg}")

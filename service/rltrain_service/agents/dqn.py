@@ -26,6 +26,11 @@ from rltrain_service.agents.common import (
 from rltrain_service.agents.networks import export_mlp, import_mlp, mlp
 
 
+def td_targets(rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor, gamma: float) -> torch.Tensor:
+    """y = r + gamma * (1 - terminated) * next_q: no bootstrap from a terminal state, only from truncated ones."""
+    return rewards + gamma * (1.0 - terminated) * next_q
+
+
 class DQNHyperparameters(ExplorationHyperparameters):
     exploration_schedule: Literal["linear", "exponential", "step"] = Field(
         "linear", description="How epsilon decays: linear over the budget, or per episode."
@@ -79,6 +84,7 @@ class DQN(Agent):
         self.target_net = mlp(self.obs_dim, self.hp.hidden_sizes, self.n_actions)
         self.target_net.load_state_dict(self.q_net.state_dict())
         self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=self.hp.learning_rate)
+        self.buffer: ReplayBuffer | None = None
 
     def _encode(self, observations: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(encode_observations(self.observation_space, observations))
@@ -102,7 +108,7 @@ class DQN(Agent):
                 next_q = next_q_target.gather(1, next_actions).squeeze(1)
             else:
                 next_q = next_q_target.max(dim=1).values
-            td_target = rewards + hp.gamma * (1.0 - terminated) * next_q
+            td_target = td_targets(rewards, terminated, next_q, hp.gamma)
         q_values = self.q_net(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
         if hp.loss == "huber":
             td_loss = F.smooth_l1_loss(q_values, td_target)
@@ -125,7 +131,7 @@ class DQN(Agent):
     def learn(self, ctx: TrainingContext) -> None:
         hp, rng = self.hp, self.rng
         schedule = hp.epsilon_schedule()
-        buffer = ReplayBuffer(hp.buffer_size, self.obs_dim, rng)
+        buffer = self.buffer = ReplayBuffer(hp.buffer_size, self.obs_dim, rng)
         env = ctx.make_env()
         env.action_space.seed(self.seed)
         raw_obs, _ = env.reset(seed=self.seed)

@@ -103,6 +103,14 @@ class QLearning(Agent):
         rows = [self.state_index(obs) for obs in observations]
         return np.argmax(self.q_table[rows], axis=1)
 
+    def td_update(self, state: int, action: int, reward: float, next_state: int, terminated: bool) -> float:
+        """One Q-learning update; returns the TD error. A terminal next state has no future value."""
+        q = self.q_table
+        future = 0.0 if terminated else self.hp.gamma * q[next_state].max()
+        td_error = reward + future - q[state, action]
+        q[state, action] += self.hp.learning_rate * td_error
+        return float(td_error)
+
     def learn(self, ctx: TrainingContext) -> None:
         hp, q, rng = self.hp, self.q_table, self.rng
         schedule = hp.epsilon_schedule()
@@ -120,8 +128,7 @@ class QLearning(Agent):
                     action = int(np.argmax(q[state]))
                 obs, reward, terminated, truncated, _ = env.step(action)
                 next_state = self.state_index(obs)
-                future = 0.0 if terminated else hp.gamma * q[next_state].max()
-                q[state, action] += hp.learning_rate * (reward + future - q[state, action])
+                self.td_update(state, action, float(reward), next_state, terminated)
                 state = next_state
                 episode_return += float(reward)
                 length += 1

@@ -1,0 +1,22 @@
+"""Building valid job specs for tests."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rltrain_service.db.engine import Database
+from rltrain_service.jobs.spec import resolve_job
+from rltrain_service.jobs.store import create_job
+from rltrain_service.schemas import JobCreate
+from rltrain_service.settings import Settings
+
+
+def gridworld_spec(**overrides: Any) -> dict[str, Any]:
+    spec = {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 50, "seed": 0}
+    spec.update(overrides)
+    return spec
+
+
+def add_job(db: Database, **overrides: Any):
+    spec = JobCreate.model_validate(gridworld_spec(**overrides))
+    return create_job(db, spec, resolve_job(spec, Settings()))

@@ -1,0 +1,31 @@
+"""A test plugin (loaded through the ``plugins`` setting): an agent whose training raises.
+
+It is how the end-to-end tests make a real worker process meet a failing job.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.q_learning import QLearning, QLearningHyperparameters
+from rltrain_service.agents.registry import register_agent
+
+
+class FaultyHyperparameters(QLearningHyperparameters):
+    fail_after_steps: int = Field(50, ge=0, description="Raise after this many env steps.")
+
+
+@register_agent
+class FaultyAgent(QLearning):
+    name = "faulty"
+    description = "Q-learning that raises after fail_after_steps steps (tests only)."
+    Hyperparameters = FaultyHyperparameters
+
+    def learn(self, ctx: TrainingContext) -> None:
+        env = ctx.make_env()
+        env.reset(seed=self.seed)
+        while ctx.timesteps < self.hp.fail_after_steps:
+            env.step(0)
+            ctx.step()
+        raise ValueError(f"deliberate failure after {ctx.timesteps} steps")

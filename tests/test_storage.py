@@ -1,0 +1,128 @@
+"""Storage and queue on both SQLite and PostgreSQL: schema by Alembic, atomic claims, event sequence numbers."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import pytest
+from sqlalchemy import inspect, select, text
+
+from rltrain_service.db.engine import Database
+from rltrain_service.db.models import Event, Job
+from rltrain_service.jobs.events import NewEvent, append_events
+from rltrain_service.jobs.queue import Claim, LeaseLost, claim_next_job, finish_job, heartbeat, record_progress
+from rltrain_service.jobs.status import IllegalTransition, JobStatus, check_transition
+
+from .factories import add_job
+
+
+def test_schema_comes_from_alembic_at_head(db):
+    tables = set(inspect(db.engine).get_table_names())
+    assert {"jobs", "events", "checkpoints", "alembic_version"} <= tables
+    with db.read() as session:
+        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0001"
+
+
+def test_sqlite_runs_with_wal_busy_timeout_and_foreign_keys(tmp_path):
+    db = Database(f"sqlite:///{tmp_path / 'pragmas.db'}")
+    with db.engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 10_000
+    db.dispose()
+
+
+def test_claim_order_is_priority_then_first_come(db):
+    low = add_job(db, priority=0)
+    high = add_job(db, priority=5)
+    low2 = add_job(db, priority=0)
+    order = [claim_next_job(db, "w", 30).job_id for _ in range(3)]
+    assert order == [high.id, low.id, low2.id]
+    assert claim_next_job(db, "w", 30) is None
+
+
+def _claim_until_empty(url: str, worker: str, out) -> None:
+    db = Database(url)
+    claimed = []
+    while (claim := claim_next_job(db, worker, 30)) is not None:
+        claimed.append(claim.job_id)
+    db.dispose()
+    out.put(claimed)
+
+
+def test_concurrent_claimers_never_share_a_job(db, database_url):
+    ids = {add_job(db).id for _ in range(40)}
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    procs = [ctx.Process(target=_claim_until_empty, args=(database_url, f"w{i}", out)) for i in range(4)]
+    for p in procs:
+        p.start()
+    results = [out.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(30)
+        assert p.exitcode == 0
+    claimed = [job_id for r in results for job_id in r]
+    assert sorted(claimed) == sorted(ids)  # every job once, none twice
+    with db.read() as session:
+        assert {j.status for j in session.scalars(select(Job))} == {"running"}
+        assert {j.attempts for j in session.scalars(select(Job))} == {1}
+
+
+def _append_many(url: str, job_id: str, batches: int) -> None:
+    db = Database(url)
+    for i in range(batches):
+        with db.write() as session:
+            append_events(session, job_id, [NewEvent("log", {"i": i, "j": k}) for k in range(5)])
+    db.dispose()
+
+
+def test_concurrent_writers_get_contiguous_unique_seqs(db, database_url):
+    job = add_job(db)
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_append_many, args=(database_url, job.id, 30)) for _ in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0  # a "database is locked" would have crashed the writer
+    with db.read() as session:
+        seqs = list(session.scalars(select(Event.seq).where(Event.job_id == job.id).order_by(Event.seq)))
+    assert seqs == list(range(1, 1 + 1 + 3 * 30 * 5))  # the queued status event, then every batch
+
+
+def test_writes_from_a_stale_lease_are_refused(db):
+    job = add_job(db)
+    claim = claim_next_job(db, "w", 30)
+    stale = Claim(job.id, "not-the-token", claim.attempt)
+    with pytest.raises(LeaseLost):
+        heartbeat(db, stale, 30)
+    with pytest.raises(LeaseLost):
+        record_progress(db, stale, [], 1, 1, None, {})
+    with pytest.raises(LeaseLost):
+        finish_job(db, stale, JobStatus.SUCCEEDED)
+    finish_job(db, claim, JobStatus.SUCCEEDED)
+    with pytest.raises(LeaseLost):  # once finished, even the real holder cannot write
+        heartbeat(db, claim, 30)
+
+
+def test_state_machine_refuses_illegal_moves():
+    check_transition("queued", JobStatus.RUNNING)
+    check_transition("running", JobStatus.QUEUED)
+    for terminal in ("succeeded", "failed", "cancelled"):
+        with pytest.raises(IllegalTransition):
+            check_transition(terminal, JobStatus.RUNNING)
+    with pytest.raises(IllegalTransition):
+        check_transition("queued", JobStatus.SUCCEEDED)
+
+
+def test_progress_batches_land_with_the_job_progress(db):
+    job = add_job(db)
+    claim = claim_next_job(db, "w", 30)
+    events = [NewEvent("metric", {"values": {"return": float(i)}}, kind="episode", timestep=i, episode=i)
+              for i in range(1, 201)]
+    record_progress(db, claim, events, 200, 200, 1234.0, {"mean_return_last_100": 150.5})
+    with db.read() as session:
+        row = session.scalar(select(Job).where(Job.id == job.id))
+        count = len(list(session.scalars(select(Event).where(Event.job_id == job.id, Event.type == "metric"))))
+    assert (row.progress_timesteps, row.steps_per_second, row.mean_return_last_100) == (200, 1234.0, 150.5)
+    assert count == 200
