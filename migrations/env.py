@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from alembic import context
+
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Base
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from rltrain._checkpoint import read_checkpoint, write_checkpoint
 from rltrain._policy import Policy
-
 from rltrain_service.agents.base import TrainingConfig
 from rltrain_service.agents.dqn import DQN, DQNHyperparameters, td_targets
 from rltrain_service.agents.q_learning import QLearning, QLearningHyperparameters

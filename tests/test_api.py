@@ -5,8 +5,8 @@ from __future__ import annotations
 import hashlib
 
 import pytest
-from rltrain._policy import Policy
 
+from rltrain._policy import Policy
 from rltrain_service.envs.gridworld import GridWorldEnv
 
 from .factories import gridworld_spec
@@ -110,7 +110,7 @@ def test_trained_job_serves_metrics_checkpoints_policy_and_predict(api, run_queu
     assert policy["grid"][3][3] == "goal"
     env = GridWorldEnv()
     obs, _ = env.reset()
-    for steps in range(1, 20):
+    for steps in range(1, 20):  # noqa: B007  (steps is read after the loop)
         obs, _, terminated, _, _ = env.step(policy["greedy_actions"][int(obs)])
         if terminated:
             break

@@ -8,8 +8,8 @@ import time
 from typing import Any
 
 import numpy as np
-from rltrain._checkpoint import write_checkpoint
 
+from rltrain._checkpoint import write_checkpoint
 from rltrain_service.db.engine import Database
 from rltrain_service.jobs.events import NewEvent
 from rltrain_service.jobs.queue import Claim, record_progress, save_checkpoint

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, Response
 from gymnasium import spaces
-from rltrain._policy import Policy
 
+from rltrain._policy import Policy
 from rltrain_service.api.deps import DatabaseDep, SettingsDep
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.envs.gridworld import ACTION_NAMES

@@ -1,0 +1,210 @@
+"""End to end: a real ``rltrain serve`` subprocess (uvicorn, SQLite file, 2 worker processes),
+driven over HTTP, WebSocket, the SDK and the CLI."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from websockets.sync.client import connect
+
+from rltrain import AsyncClient, Client, NotFound
+from rltrain_service.envs.gridworld import GridWorldEnv
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(240)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    data_dir = tmp_path_factory.mktemp("serve")
+    port = free_port()
+    env = {
+        **os.environ,
+        "RLTRAIN_DATA_DIR": str(data_dir),
+        "RLTRAIN_PLUGINS": json.dumps(["tests.plugins.faulty_agent"]),
+        "RLTRAIN_HEARTBEAT_INTERVAL": "0.2",
+        "RLTRAIN_POLL_INTERVAL": "0.1",
+        "RLTRAIN_EVENTS_POLL_INTERVAL": "0.05",
+        "PYTHONPATH": str(REPO),
+    }
+    env.pop("RLTRAIN_DATABASE_URL", None)
+    log = open(data_dir / "serve.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers", "2"],
+                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=data_dir)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            log.close()
+            raise RuntimeError(f"serve did not start:\n{(data_dir / 'serve.log').read_text()}")
+        time.sleep(0.2)
+    yield {"url": url, "port": port, "data_dir": data_dir, "proc": proc}
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    log.close()
+
+
+@pytest.fixture
+def client(server):
+    with Client(server["url"]) as c:
+        yield c
+
+
+def ws_url(server, job_id, after):
+    return f"ws://127.0.0.1:{server['port']}/api/v1/jobs/{job_id}/events?after={after}"
+
+
+def test_http_submit_and_websocket_replay_across_a_dropped_connection(server):
+    spec = {"agent": "q_learning", "env": "CartPole-v1", "total_timesteps": 5_000_000, "seed": 3,
+            "eval": {"every_timesteps": 20_000, "episodes": 3}}
+    response = httpx.post(f"{server['url']}/api/v1/jobs", json=spec)
+    assert response.status_code == 201
+    job_id = response.json()["id"]
+
+    first: list[dict] = []
+    with connect(ws_url(server, job_id, 0)) as ws:
+        while len(first) < 40:
+            first.append(json.loads(ws.recv(timeout=60)))
+    # The socket was dropped while the job runs; pick up from the last seq seen.
+    assert httpx.get(f"{server['url']}/api/v1/jobs/{job_id}").json()["status"] in ("queued", "running")
+    rest: list[dict] = []
+    with connect(ws_url(server, job_id, first[-1]["seq"])) as ws:
+        for message in ws:
+            rest.append(json.loads(message))
+            if len(rest) == 300:  # enough live events: end the job so the stream closes
+                assert httpx.post(f"{server['url']}/api/v1/jobs/{job_id}/cancel").status_code == 202
+        assert ws.close_code == 1000
+    events = first + rest
+    seqs = [e["seq"] for e in events]
+    assert seqs == list(range(1, len(events) + 1))  # no gap, no duplicate
+    assert events[0]["type"] == "status" and events[0]["data"]["status"] == "queued"
+    assert events[1]["type"] == "status" and events[1]["data"]["status"] == "running"
+    assert events[-1]["type"] == "status" and events[-1]["data"]["status"] == "cancelled"
+    assert {e["type"] for e in events} >= {"status", "metric", "checkpoint"}
+    assert all(e["job_id"] == job_id for e in events)
+    metric = next(e for e in events if e["type"] == "metric")
+    assert metric["data"]["seq"] == metric["seq"] and metric["data"]["kind"] in ("episode", "train", "eval")
+
+    with connect(ws_url(server, job_id, 0)) as ws:  # a full replay of the finished job is the same stream
+        replay = [json.loads(m) for m in ws]
+    assert [e["seq"] for e in replay] == seqs
+
+
+def test_sdk_submit_events_wait_metrics_download_load_policy_act(server, client, tmp_path):
+    job = client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=1000, seed=0,
+                        eval={"every_timesteps": 2000, "episodes": 5})
+    events = list(client.events(job.id))
+    assert events[-1].is_terminal and events[-1].data["status"] == "succeeded"
+    done = client.wait(job.id, timeout=60)
+    assert done.status == "succeeded" and done.progress.episodes == 1000
+    metrics = client.metrics(job.id)
+    assert len([m for m in metrics if m.kind == "episode"]) == 1000
+    path = tmp_path / "model.safetensors"
+    payload = client.download_checkpoint(job.id, "best", path)
+    assert path.read_bytes() == payload
+    policy = client.load_policy(job.id)
+    env = GridWorldEnv()
+    obs, _ = env.reset()
+    for steps in range(1, 30):  # noqa: B007  (steps is read after the loop)
+        obs, _, terminated, _, _ = env.step(policy.act(obs))
+        if terminated:
+            break
+    assert terminated and steps == 6
+    assert client.predict(job.id, [0, 1, 2]) == policy.act_batch([0, 1, 2])
+    with pytest.raises(NotFound):
+        list(client.events("job_doesnotexist"))
+
+
+def test_async_client_follows_events(server):
+    async def main():
+        async with AsyncClient(server["url"]) as client:
+            job = await client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=200, seed=1)
+            seqs = [event.seq async for event in client.events(job.id)]
+            finished = await client.wait(job.id, timeout=60)
+            return seqs, finished
+
+    seqs, finished = asyncio.run(main())
+    assert finished.status == "succeeded"
+    assert seqs == list(range(1, len(seqs) + 1))
+
+
+def test_two_jobs_train_at_the_same_time_on_two_workers(client):
+    jobs = [client.submit(agent="q_learning", env="CartPole-v1", total_timesteps=100_000, seed=s,
+                          eval={"every_timesteps": None, "episodes": 1}) for s in (10, 11)]
+    a, b = (client.wait(j.id, timeout=180) for j in jobs)
+    assert a.status == b.status == "succeeded"
+    assert a.started_at < b.finished_at and b.started_at < a.finished_at  # they overlapped
+
+
+def test_cancel_takes_effect_within_two_seconds(client):
+    job = client.submit(agent="dqn", env="CartPole-v1", total_timesteps=1_000_000, seed=0)
+    deadline = time.monotonic() + 60
+    while client.get(job.id).progress.timesteps < 500:
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    start = time.monotonic()
+    assert client.cancel(job.id).status == "running"  # accepted; the worker stops cooperatively
+    while client.get(job.id).status != "cancelled":
+        assert time.monotonic() - start < 2.0, "cancel took longer than two seconds"
+        time.sleep(0.05)
+    assert client.get(job.id).finished_at is not None
+
+
+def test_failing_job_ends_failed_and_the_worker_carries_on(client):
+    bad = client.submit(agent="faulty", env="GridWorld-v0", total_episodes=10, hyperparameters={"fail_after_steps": 5})
+    failed = client.wait(bad.id, timeout=60)
+    assert failed.status == "failed"
+    assert failed.error.code == "training_error" and "deliberate failure after 5 steps" in failed.error.message
+    goods = [client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=100, seed=s) for s in range(3)]
+    assert [client.wait(g.id, timeout=60).status for g in goods] == ["succeeded"] * 3
+
+
+def run_cli(server, *args, timeout=120):
+    env = {**os.environ, "RLTRAIN_API_URL": server["url"], "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-m", "rltrain.cli", *args], env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_cli_submit_follow_status_list_cancel_download(server, tmp_path):
+    result = run_cli(server, "submit", "q_learning", "GridWorld-v0", "--episodes", "400", "--seed", "0",
+                     "--set", "learning_rate=0.2", "--eval-every", "1000", "--follow")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "succeeded" in result.stdout and "eval at" in result.stdout
+    job_id = result.stdout.split("submitted ")[1].split()[0]
+
+    status = run_cli(server, "status", job_id, "--json")
+    assert status.returncode == 0 and json.loads(status.stdout)["hyperparameters"]["learning_rate"] == 0.2
+    listing = run_cli(server, "list", "--agent", "q_learning")
+    assert job_id in listing.stdout
+    cancel = run_cli(server, "cancel", job_id)
+    assert cancel.returncode == 2 and "409" in cancel.stderr  # already finished
+    out = tmp_path / "policy.safetensors"
+    download = run_cli(server, "download", job_id, "-o", str(out))
+    assert download.returncode == 0 and out.stat().st_size > 0
+    bad = run_cli(server, "submit", "dqm", "CartPole-v1", "--timesteps", "10")
+    assert bad.returncode == 2 and "did you mean 'dqn'" in bad.stderr
