@@ -208,3 +208,18 @@ def test_cli_submit_follow_status_list_cancel_download(server, tmp_path):
     assert download.returncode == 0 and out.stat().st_size > 0
     bad = run_cli(server, "submit", "dqm", "CartPole-v1", "--timesteps", "10")
     assert bad.returncode == 2 and "did you mean 'dqn'" in bad.stderr
+
+
+def test_many_idle_subscribers_do_not_hold_a_job_back(server, client):
+    job = client.submit(agent="q_learning", env="CartPole-v1", total_timesteps=60_000, seed=5,
+                        eval={"every_timesteps": 20_000, "episodes": 2})
+    sockets = [connect(ws_url(server, job.id, 0)) for _ in range(10)]  # opened, never read while it trains
+    try:
+        done = client.wait(job.id, timeout=120)
+        assert done.status == "succeeded"
+        for ws in sockets:
+            seqs = [json.loads(m)["seq"] for m in ws]  # each still gets the whole stream, then a close
+            assert seqs == list(range(1, len(seqs) + 1)) and ws.close_code == 1000
+    finally:
+        for ws in sockets:
+            ws.close()

@@ -126,3 +126,28 @@ def test_progress_batches_land_with_the_job_progress(db):
         count = len(list(session.scalars(select(Event).where(Event.job_id == job.id, Event.type == "metric"))))
     assert (row.progress_timesteps, row.steps_per_second, row.mean_return_last_100) == (200, 1234.0, 150.5)
     assert count == 200
+
+
+def test_expired_lease_is_requeued_then_fails_worker_lost_after_max_attempts(db):
+    import time
+
+    from rltrain_service.jobs.queue import requeue_expired_leases
+
+    job = add_job(db)
+    first = claim_next_job(db, "w1", lease_seconds=0.2)
+    assert requeue_expired_leases(db, max_attempts=2) == []  # still leased
+    time.sleep(0.3)
+    assert requeue_expired_leases(db, max_attempts=2) == [job.id]
+    second = claim_next_job(db, "w2", lease_seconds=0.2)
+    assert (second.job_id, second.attempt) == (job.id, 2)
+    with pytest.raises(LeaseLost):  # the first worker, waking up, is fenced off
+        record_progress(db, first, [], 10, 1, None, {})
+    time.sleep(0.3)
+    assert requeue_expired_leases(db, max_attempts=2) == [job.id]
+    with db.read() as session:
+        row = session.scalar(select(Job).where(Job.id == job.id))
+        statuses = [e.data["status"] for e in session.scalars(
+            select(Event).where(Event.job_id == job.id, Event.type == "status").order_by(Event.seq))]
+    assert (row.status, row.error_code, row.attempts) == ("failed", "worker_lost", 2)
+    assert statuses == ["queued", "running", "queued", "running", "failed"]
+    assert claim_next_job(db, "w3", 30) is None

@@ -25,6 +25,7 @@ class Settings(BaseSettings):
     poll_interval: float = Field(0.5, gt=0, description="Seconds an idle worker waits between queue polls.")
     heartbeat_interval: float = Field(0.5, gt=0, description="Seconds between a worker's heartbeats.")
     lease_seconds: float = Field(30.0, gt=0, description="A claim expires this long after the last heartbeat.")
+    max_attempts: int = Field(3, ge=1, description="Claims a job gets before it fails with worker_lost.")
     metrics_flush_interval: float = Field(0.5, gt=0, description="Seconds between batched metric writes.")
     events_poll_interval: float = Field(0.2, gt=0, description="Seconds between WebSocket polls for new events.")
     torch_threads: int = Field(1, ge=1, le=256, description="Torch intra-op threads per worker process.")

@@ -33,6 +33,43 @@ class Claim:
     attempt: int
 
 
+def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
+    """Give jobs whose worker stopped heartbeating back to the queue; fail those out of attempts.
+
+    Returns the ids it moved. Safe to call from every worker: each job moves once, in one transaction.
+    """
+    moved = []
+    with db.write() as session:
+        expired = session.scalars(
+            select(Job)
+            .where(Job.status == JobStatus.RUNNING, Job.lease_expires_at < utcnow())
+            .order_by(Job.pk)
+            .limit(100)
+            .with_for_update(skip_locked=True)
+        ).all()
+        for job in expired:
+            worker = job.worker_id
+            job.lease_token = None
+            job.lease_expires_at = None
+            job.worker_id = None
+            if job.attempts >= max_attempts:
+                check_transition(job.status, JobStatus.FAILED)
+                job.status = JobStatus.FAILED
+                job.finished_at = utcnow()
+                job.error_code = "worker_lost"
+                job.error_message = f"the worker stopped heartbeating on each of {job.attempts} attempts"
+            else:
+                check_transition(job.status, JobStatus.QUEUED)
+                job.status = JobStatus.QUEUED
+            session.flush()
+            append_events(session, job.id, [
+                NewEvent("log", {"level": "warning", "message": f"lease of worker {worker} expired"}),
+                NewEvent("status", status_event_data(job)),
+            ])
+            moved.append(job.id)
+    return moved
+
+
 def claim_next_job(db: Database, worker_id: str, lease_seconds: float) -> Claim | None:
     """Take the highest-priority, oldest queued job, or return None when the queue is empty."""
     with db.write() as session:

@@ -22,6 +22,7 @@ from rltrain_service.jobs.queue import (
     finish_job,
     heartbeat,
     load_claimed_job,
+    requeue_expired_leases,
 )
 from rltrain_service.jobs.spec import training_config
 from rltrain_service.jobs.status import JobStatus
@@ -78,6 +79,8 @@ class Worker:
 
     def run_one(self) -> bool:
         """Claim and run one job; return False when the queue was empty."""
+        for job_id in requeue_expired_leases(self.db, self.settings.max_attempts):
+            log.warning("job %s: its worker's lease expired; requeued or failed", job_id)
         claim = claim_next_job(self.db, self.worker_id, self.settings.lease_seconds)
         if claim is None:
             return False
