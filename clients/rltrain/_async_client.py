@@ -94,7 +94,7 @@ class AsyncClient(BaseClient):
 
         return Policy.from_bytes(await self.download_checkpoint(job_id, checkpoint))
 
-    async def predict(self, job_id: str, observations: list[Any], checkpoint: str = "best") -> list[int]:
+    async def predict(self, job_id: str, observations: list[Any], checkpoint: str = "best") -> list[Any]:
         body = {"observations": observations, "checkpoint": checkpoint}
         return (await self._request("POST", f"/jobs/{job_id}/predict", json=body))["actions"]
 

@@ -100,7 +100,7 @@ class Client(BaseClient):
 
         return Policy.from_bytes(self.download_checkpoint(job_id, checkpoint))
 
-    def predict(self, job_id: str, observations: list[Any], checkpoint: str = "best") -> list[int]:
+    def predict(self, job_id: str, observations: list[Any], checkpoint: str = "best") -> list[Any]:
         body = {"observations": observations, "checkpoint": checkpoint}
         return self._request("POST", f"/jobs/{job_id}/predict", json=body)["actions"]
 

@@ -4,7 +4,9 @@ The checkpoint's ``policy`` spec says how to turn an observation into an action:
 
 * ``q_table``: look the observation's row up (directly, or through per-dimension bin edges) and take
   the best action;
-* ``mlp_q``: a ReLU network over the (one-hot or flat) observation; take the best action.
+* ``mlp_q``: a ReLU network over the (one-hot or flat) observation; take the best action;
+* ``mlp_categorical``: the actor network's logits; take the most likely action;
+* ``mlp_gaussian``: the actor network's mean, clipped to the action bounds (a list of floats).
 
 Ties go to the lowest action index, as with ``argmax`` during training.
 """
@@ -34,7 +36,7 @@ class Policy:
             obs = self.spec["observation"]
             self._edges = [np.asarray(e) for e in obs["edges"]] if obs["type"] == "bins" else None
             self._start = int(obs.get("start", 0))
-        elif kind == "mlp_q":
+        elif kind in ("mlp_q", "mlp_categorical", "mlp_gaussian"):
             self._layers = [
                 (np.asarray(tensors[f"{name}.weight"], dtype=np.float32),
                  np.asarray(tensors[f"{name}.bias"], dtype=np.float32))
@@ -84,21 +86,30 @@ class Policy:
         return x.reshape(x.shape[0], -1)
 
     def q_values(self, observations: Sequence[Any]) -> Any:
-        """Action values for a batch of observations, shape (batch, n_actions)."""
-        np = self._np
+        """Action values (or logits, or Gaussian means) for a batch of observations, one row each."""
         if self.spec["type"] == "q_table":
             return self._q_table[[self._table_row(o) for o in observations]]
+        return self._forward(observations)
+
+    def _forward(self, observations: Sequence[Any]) -> Any:
+        np = self._np
         x = self._encode(observations)
+        activation = self.spec.get("activation", "relu")
         for i, (weight, bias) in enumerate(self._layers):
             x = x @ weight.T + bias
             if i < len(self._layers) - 1:
-                x = np.maximum(x, 0.0)
+                x = np.tanh(x) if activation == "tanh" else np.maximum(x, 0.0)
         return x
 
-    def act_batch(self, observations: Sequence[Any]) -> list[int]:
-        """Greedy actions for a batch of observations."""
-        return [int(a) for a in self._np.argmax(self.q_values(observations), axis=1)]
+    def act_batch(self, observations: Sequence[Any]) -> list[Any]:
+        """Greedy actions for a batch of observations: ints, or lists of floats for continuous actions."""
+        np = self._np
+        if self.spec["type"] == "mlp_gaussian":
+            low = np.asarray(self.spec["low"], dtype=np.float32)
+            high = np.asarray(self.spec["high"], dtype=np.float32)
+            return np.clip(self._forward(observations), low, high).tolist()
+        return [int(a) for a in np.argmax(self.q_values(observations), axis=1)]
 
-    def act(self, observation: Any) -> int:
+    def act(self, observation: Any) -> Any:
         """The greedy action for one observation."""
         return self.act_batch([observation])[0]

@@ -132,7 +132,7 @@ class PredictRequest(StrictModel):
 
 
 class PredictResponse(BaseModel):
-    actions: list[int]
+    actions: list[int | list[float]]
     checkpoint_id: str
 
 

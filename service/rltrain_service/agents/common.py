@@ -48,6 +48,17 @@ class ExplorationHyperparameters(Hyperparameters):
         )
 
 
+def adam(params, lr: float, eps: float = 1e-8):
+    """Adam, fused into one kernel per step where torch offers it on this device (fewer small CPU ops)."""
+    import torch
+
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr, eps=eps)
+
+
 def flat_obs_dim(space: gym.Space) -> int:
     """Input width of a network for this observation space (Discrete is one-hot encoded)."""
     if isinstance(space, spaces.Discrete):
@@ -117,23 +128,22 @@ class ReplayBuffer:
 
 
 def evaluate_policy(
-    act: Callable[[np.ndarray], np.ndarray], env: gym.Env, episodes: int, seed: int
+    act: Callable[[np.ndarray], np.ndarray], envs: gym.vector.VectorEnv, seed: int
 ) -> tuple[float, float, float]:
-    """Run ``episodes`` episodes with a deterministic policy; return (mean return, std, mean length).
+    """One episode per sub-environment of ``envs``, side by side, with a deterministic policy.
 
-    ``act`` maps a batch of raw observations to a batch of actions. The environment is reseeded from
-    ``seed`` so that every evaluation of a job sees the same starting states.
+    ``act`` maps a batch of raw observations to a batch of actions. Returns (mean return, std, mean
+    length). The vector env is reseeded from ``seed`` so every evaluation of a job starts alike; steps
+    after a sub-env's episode ended (Gymnasium autoresets it) are not counted.
     """
-    returns, lengths = [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        total, length, done = 0.0, 0, False
-        while not done:
-            action = act(np.asarray(obs)[None])[0]
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            length += 1
-            done = terminated or truncated
-        returns.append(total)
-        lengths.append(length)
-    return float(np.mean(returns)), float(np.std(returns)), float(np.mean(lengths))
+    obs, _ = envs.reset(seed=seed)
+    n = envs.num_envs
+    returns = np.zeros(n)
+    lengths = np.zeros(n, dtype=np.int64)
+    running = np.ones(n, dtype=bool)
+    while running.any():
+        obs, rewards, terminated, truncated, _ = envs.step(act(obs))
+        returns += np.asarray(rewards, dtype=np.float64) * running
+        lengths += running
+        running &= ~(np.asarray(terminated) | np.asarray(truncated))
+    return float(returns.mean()), float(returns.std()), float(lengths.mean())

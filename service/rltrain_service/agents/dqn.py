@@ -20,6 +20,7 @@ from rltrain_service.agents.base import Agent, TrainingContext
 from rltrain_service.agents.common import (
     ExplorationHyperparameters,
     ReplayBuffer,
+    adam,
     encode_observations,
     flat_obs_dim,
 )
@@ -83,7 +84,7 @@ class DQN(Agent):
         self.q_net = mlp(self.obs_dim, self.hp.hidden_sizes, self.n_actions)
         self.target_net = mlp(self.obs_dim, self.hp.hidden_sizes, self.n_actions)
         self.target_net.load_state_dict(self.q_net.state_dict())
-        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=self.hp.learning_rate)
+        self.optimizer = adam(self.q_net.parameters(), lr=self.hp.learning_rate)
         self.buffer: ReplayBuffer | None = None
 
     def _encode(self, observations: np.ndarray) -> torch.Tensor:

@@ -8,15 +8,27 @@ import numpy as np
 import torch
 from torch import nn
 
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
-    """Linear layers with ReLU between them; layer ``i`` of the result is at index ``2 * i``."""
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "relu",
+        out_gain: float | None = None) -> nn.Sequential:
+    """Linear layers with ``activation`` between them; layer ``i`` of the result is at index ``2 * i``.
+
+    With ``out_gain`` the weights get orthogonal initialisation (sqrt(2) for hidden layers, ``out_gain``
+    for the last), as policy-gradient implementations usually do.
+    """
     layers: list[nn.Module] = []
     width = in_dim
     for h in hidden:
-        layers += [nn.Linear(width, h), nn.ReLU()]
+        layers += [nn.Linear(width, h), ACTIVATIONS[activation]()]
         width = h
     layers.append(nn.Linear(width, out_dim))
+    if out_gain is not None:
+        linears = [m for m in layers if isinstance(m, nn.Linear)]
+        for i, layer in enumerate(linears):
+            nn.init.orthogonal_(layer.weight, gain=out_gain if i == len(linears) - 1 else 2**0.5)
+            nn.init.zeros_(layer.bias)
     return nn.Sequential(*layers)
 
 

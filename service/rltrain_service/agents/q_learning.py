@@ -1,6 +1,8 @@
-"""Tabular Q-learning (Watkins & Dayan, 1992, https://doi.org/10.1007/BF00992698).
+"""Tabular Q-learning (Watkins & Dayan, 1992, https://doi.org/10.1007/BF00992698) and SARSA.
 
-Q(s, a) <- Q(s, a) + alpha * [r + gamma * max_a' Q(s', a') - Q(s, a)], with epsilon-greedy exploration.
+Q(s, a) <- Q(s, a) + alpha * [r + gamma * max_a' Q(s', a') - Q(s, a)], with epsilon-greedy exploration;
+``variant="sarsa"`` uses the action actually taken next, Q(s', a'), in place of the max (Rummery &
+Niranjan, 1994).
 A terminal s' has no future value; a time-limit truncation still bootstraps from s'. Continuous
 observations (CartPole) are discretised as in the seed document: each dimension is cut at
 ``np.linspace(low, high, bins)`` and ``np.digitize`` gives its bin, so each dimension has ``bins + 1`` cells.
@@ -8,7 +10,7 @@ observations (CartPole) are discretised as in the seed document: each dimension 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +24,9 @@ MAX_TABLE_STATES = 2_000_000
 
 
 class QLearningHyperparameters(ExplorationHyperparameters):
+    variant: Literal["q_learning", "sarsa"] = Field(
+        "q_learning", description="q_learning bootstraps from max Q(s', .), sarsa from Q(s', a') of the next action."
+    )
     learning_rate: float = Field(0.1, gt=0.0, le=1.0, description="alpha, the step size of the TD update.")
     gamma: float = Field(0.95, ge=0.0, le=1.0, description="Discount factor.")
     bins: int = Field(10, ge=1, le=100, description="Box observations: cut points per dimension (bins + 1 cells).")
@@ -103,10 +108,15 @@ class QLearning(Agent):
         rows = [self.state_index(obs) for obs in observations]
         return np.argmax(self.q_table[rows], axis=1)
 
-    def td_update(self, state: int, action: int, reward: float, next_state: int, terminated: bool) -> float:
-        """One Q-learning update; returns the TD error. A terminal next state has no future value."""
+    def td_update(self, state: int, action: int, reward: float, next_state: int, terminated: bool,
+                  next_action: int | None = None) -> float:
+        """One TD update; returns the TD error. A terminal next state has no future value.
+
+        With ``next_action`` (SARSA) the target uses Q(s', a'); without it (Q-learning) max_a Q(s', a).
+        """
         q = self.q_table
-        future = 0.0 if terminated else self.hp.gamma * q[next_state].max()
+        next_value = q[next_state].max() if next_action is None else q[next_state, next_action]
+        future = 0.0 if terminated else self.hp.gamma * next_value
         td_error = reward + future - q[state, action]
         q[state, action] += self.hp.learning_rate * td_error
         return float(td_error)
@@ -117,19 +127,24 @@ class QLearning(Agent):
         env = ctx.make_env()
         env.action_space.seed(self.seed)
         obs, _ = env.reset(seed=self.seed)
+        sarsa = hp.variant == "sarsa"
+
+        def choose(state: int, epsilon: float) -> int:
+            if rng.random() < epsilon:
+                return int(rng.integers(self.n_actions))
+            return int(np.argmax(q[state]))
+
         while not ctx.done:
             epsilon = schedule.value(ctx.episodes, ctx.budget_used)
             state = self.state_index(obs)
+            action = choose(state, epsilon)
             episode_return, length, done = 0.0, 0, False
             while not done and not ctx.done:
-                if rng.random() < epsilon:
-                    action = int(rng.integers(self.n_actions))
-                else:
-                    action = int(np.argmax(q[state]))
                 obs, reward, terminated, truncated, _ = env.step(action)
                 next_state = self.state_index(obs)
-                self.td_update(state, action, float(reward), next_state, terminated)
-                state = next_state
+                next_action = choose(next_state, epsilon)
+                self.td_update(state, action, float(reward), next_state, terminated, next_action if sarsa else None)
+                state, action = next_state, next_action
                 episode_return += float(reward)
                 length += 1
                 done = terminated or truncated

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import difflib
 
+from rltrain_service.agents.a2c import A2C
 from rltrain_service.agents.base import Agent
 from rltrain_service.agents.dqn import DQN
+from rltrain_service.agents.ppo import PPO
 from rltrain_service.agents.q_learning import QLearning
+from rltrain_service.agents.reinforce import Reinforce
 
-AGENTS: dict[str, type[Agent]] = {cls.name: cls for cls in (QLearning, DQN)}
+AGENTS: dict[str, type[Agent]] = {cls.name: cls for cls in (QLearning, DQN, Reinforce, A2C, PPO)}
 
 
 def register_agent(cls: type[Agent]) -> type[Agent]:

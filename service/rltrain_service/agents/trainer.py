@@ -14,7 +14,7 @@ from rltrain_service import __version__
 from rltrain_service.agents.base import Agent, TrainingConfig, TrainingContext, TrainingHooks, TrainingResult
 from rltrain_service.agents.common import evaluate_policy
 from rltrain_service.agents.registry import get_agent_class
-from rltrain_service.envs.catalog import get_env_entry
+from rltrain_service.envs.catalog import get_env_entry, make_vec_env
 
 # Evaluation starts from its own seeds, far from the training env's, so the two never share episodes.
 EVAL_SEED_OFFSET = 1_000_003
@@ -70,11 +70,11 @@ def run_training(config: TrainingConfig, hooks: TrainingHooks) -> TrainingResult
     seed_everything(config.seed)
     entry = get_env_entry(config.env)
     agent = build_agent(config)
-    eval_env = entry.make(config.env_kwargs)
+    eval_envs = make_vec_env(config.env, config.env_kwargs, config.eval_episodes)
     ctx: TrainingContext
 
     def evaluate() -> tuple[float, float, float]:
-        return evaluate_policy(agent.predict, eval_env, config.eval_episodes, config.seed + EVAL_SEED_OFFSET)
+        return evaluate_policy(agent.predict, eval_envs, config.seed + EVAL_SEED_OFFSET)
 
     def save(kind: str, eval_return: float | None) -> None:
         tensors, spec = agent.policy_tensors()
@@ -89,6 +89,6 @@ def run_training(config: TrainingConfig, hooks: TrainingHooks) -> TrainingResult
                 ctx.evaluate()
             save("final", ctx.last_eval_return)
     finally:
-        eval_env.close()
+        eval_envs.close()
     hooks.progress(ctx.timesteps, ctx.episodes)
     return ctx.result()

@@ -126,6 +126,16 @@ def make_env(env_id: str, kwargs: dict[str, Any] | None = None, **extra: Any) ->
     return get_env_entry(env_id).make(kwargs, **extra)
 
 
+def make_vec_env(env_id: str, kwargs: dict[str, Any] | None, n_envs: int) -> gym.vector.VectorEnv:
+    """``n_envs`` copies of an allowed env: Gymnasium's own vectorised implementation where the env has
+    one (CartPole), else a synchronous vector env in this process."""
+    entry = get_env_entry(env_id)
+    resolved = entry.kwargs_model.model_validate(kwargs or {}).model_dump()
+    if gym.spec(env_id).vector_entry_point is not None:
+        return gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", **resolved)
+    return gym.vector.SyncVectorEnv([lambda: entry.make(resolved) for _ in range(n_envs)])
+
+
 def describe_space(space: gym.Space) -> dict[str, Any]:
     """A JSON description of a Gymnasium space, for the catalogue and for checkpoints."""
     if isinstance(space, spaces.Discrete):

@@ -1,0 +1,214 @@
+"""What the on-policy agents (REINFORCE, A2C, PPO) share: vectorised collection, GAE, actor-critic nets.
+
+Collection runs ``n_envs`` environments through Gymnasium's vector API (its own vectorised
+implementation where the env has one, e.g. CartPole). Gymnasium 1.x vector envs autoreset on the
+*next* step: the step after an episode ends returns the first observation of the next episode, with
+reward 0, and ignores the action. Such a step is not a transition; ``valid`` marks it 0, it is left out
+of every loss and it is not counted as an environment step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+from torch.distributions import Categorical, Normal
+
+from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.common import encode_observations, flat_obs_dim
+from rltrain_service.agents.networks import export_mlp, import_mlp, mlp
+
+
+def bootstrap_truncated(rewards: np.ndarray, truncated: np.ndarray, terminated: np.ndarray,
+                        final_values: np.ndarray, gamma: float) -> np.ndarray:
+    """Fold the value of the state a time limit cut off into that step's reward: r + gamma * V(s_final)."""
+    cut = truncated & ~terminated
+    return rewards + gamma * final_values * cut
+
+
+def compute_gae(rewards: np.ndarray, values: np.ndarray, episode_ends: np.ndarray, last_values: np.ndarray,
+                gamma: float, gae_lambda: float) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised advantage estimation (Schulman et al., 2016, https://arxiv.org/abs/1506.02438).
+
+    Arrays are (steps, envs). ``episode_ends[t]`` is true where step t ended an episode (terminated, or
+    truncated with the bootstrap already folded into the reward), so nothing flows back across it.
+    Returns (advantages, returns = advantages + values).
+    """
+    steps = rewards.shape[0]
+    advantages = np.zeros_like(rewards, dtype=np.float32)
+    last_gae = np.zeros(rewards.shape[1], dtype=np.float32)
+    for t in range(steps - 1, -1, -1):
+        next_values = last_values if t == steps - 1 else values[t + 1]
+        not_end = 1.0 - episode_ends[t].astype(np.float32)
+        delta = rewards[t] + gamma * next_values * not_end - values[t]
+        last_gae = delta + gamma * gae_lambda * not_end * last_gae
+        advantages[t] = last_gae
+    return advantages, advantages + values
+
+
+class ActorCritic(nn.Module):
+    """Separate actor and critic MLPs; a categorical head for Discrete actions, Gaussian for Box."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space, hidden: list[int],
+                 activation: str = "tanh", log_std_init: float = 0.0):
+        super().__init__()
+        self.observation_space = observation_space
+        self.action_space = action_space
+        obs_dim = flat_obs_dim(observation_space)
+        self.continuous = isinstance(action_space, spaces.Box)
+        out = int(np.prod(action_space.shape)) if self.continuous else int(action_space.n)
+        self.actor = mlp(obs_dim, hidden, out, activation, out_gain=0.01)
+        self.critic = mlp(obs_dim, hidden, 1, activation, out_gain=1.0)
+        self.activation = activation
+        if self.continuous:
+            self.log_std = nn.Parameter(torch.full((out,), float(log_std_init)))
+            self.low = torch.as_tensor(action_space.low, dtype=torch.float32)
+            self.high = torch.as_tensor(action_space.high, dtype=torch.float32)
+
+    def encode(self, observations: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(encode_observations(self.observation_space, observations))
+
+    def distribution(self, obs: torch.Tensor):
+        out = self.actor(obs)
+        if self.continuous:
+            return Normal(out, self.log_std.exp().expand_as(out))
+        return Categorical(logits=out)
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def log_prob(self, dist, actions: torch.Tensor) -> torch.Tensor:
+        return dist.log_prob(actions).sum(-1) if self.continuous else dist.log_prob(actions)
+
+    def entropy(self, dist) -> torch.Tensor:
+        return dist.entropy().sum(-1) if self.continuous else dist.entropy()
+
+    def env_actions(self, actions: torch.Tensor) -> np.ndarray:
+        """What the environment receives: Gaussian samples clipped to the action bounds."""
+        if self.continuous:
+            return torch.clamp(actions, self.low, self.high).numpy()
+        return actions.numpy()
+
+    def greedy(self, observations: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            out = self.actor(self.encode(observations))
+            if self.continuous:
+                return torch.clamp(out, self.low, self.high).numpy()
+            return out.argmax(dim=1).numpy()
+
+    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        tensors, layers = export_mlp(self.actor, "actor")
+        critic, _ = export_mlp(self.critic, "critic")
+        tensors.update(critic)
+        observation: dict[str, Any] = {"type": "box"}
+        if isinstance(self.observation_space, spaces.Discrete):
+            observation = {"type": "one_hot", "n": int(self.observation_space.n),
+                           "start": int(self.observation_space.start)}
+        spec: dict[str, Any] = {"layers": layers, "activation": self.activation, "observation": observation}
+        if self.continuous:
+            tensors["log_std"] = self.log_std.detach().numpy().copy()
+            spec.update(type="mlp_gaussian", low=self.action_space.low.tolist(), high=self.action_space.high.tolist())
+        else:
+            spec.update(type="mlp_categorical", n_actions=int(self.action_space.n))
+        return tensors, spec
+
+    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
+        import_mlp(self.actor, "actor", tensors)
+        import_mlp(self.critic, "critic", tensors)
+        if self.continuous:
+            with torch.no_grad():
+                self.log_std.copy_(torch.from_numpy(np.asarray(tensors["log_std"])))
+
+
+class Rollout(NamedTuple):
+    observations: torch.Tensor  # (steps * envs, obs_dim)
+    actions: torch.Tensor
+    log_probs: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    values: torch.Tensor
+    valid: torch.Tensor  # 1.0 for real transitions, 0.0 for autoreset steps
+
+
+@dataclass
+class VectorCollector:
+    """Steps a vector env with a policy, tracks episode statistics, and builds GAE rollouts."""
+
+    envs: gym.vector.VectorEnv
+    model: ActorCritic
+    ctx: TrainingContext
+    seed: int
+
+    def __post_init__(self) -> None:
+        raw, _ = self.envs.reset(seed=self.seed)
+        self.n = self.envs.num_envs
+        self.obs = encode_observations(self.model.observation_space, raw)
+        self.after_end = np.zeros(self.n, dtype=bool)  # this env's next step is an autoreset
+        self.episode_returns = np.zeros(self.n)
+        self.episode_lengths = np.zeros(self.n, dtype=np.int64)
+
+    def _step(self, actions: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One vector step; returns (rewards, terminated, truncated, valid) and records finished episodes."""
+        valid = ~self.after_end
+        raw, rewards, terminated, truncated, _ = self.envs.step(self.model.env_actions(actions))
+        next_obs = encode_observations(self.model.observation_space, raw)
+        rewards = np.asarray(rewards, dtype=np.float32) * valid
+        ended = (terminated | truncated) & valid
+        self.episode_returns += rewards
+        self.episode_lengths += valid
+        n_valid = int(valid.sum())
+        for i in np.flatnonzero(ended):
+            self.ctx.episode_done(float(self.episode_returns[i]), int(self.episode_lengths[i]))
+        self.episode_returns[ended] = 0.0
+        self.episode_lengths[ended] = 0
+        self.after_end = ended
+        self.final_obs = next_obs  # where a step ended an episode, this is its final observation
+        self.obs = next_obs
+        if n_valid:
+            self.ctx.step(n_valid)
+        return rewards, terminated & valid, truncated & valid, valid
+
+    def collect(self, n_steps: int, gamma: float, gae_lambda: float) -> Rollout:
+        model, obs_dim = self.model, self.obs.shape[1]
+        observations = np.zeros((n_steps, self.n, obs_dim), dtype=np.float32)
+        action_shape = (n_steps, self.n, *((model.action_space.shape) if model.continuous else ()))
+        actions = torch.zeros(action_shape, dtype=torch.float32 if model.continuous else torch.int64)
+        log_probs = torch.zeros((n_steps, self.n))
+        values = np.zeros((n_steps, self.n), dtype=np.float32)
+        rewards = np.zeros((n_steps, self.n), dtype=np.float32)
+        ends = np.zeros((n_steps, self.n), dtype=bool)
+        valid = np.zeros((n_steps, self.n), dtype=np.float32)
+        for t in range(n_steps):
+            observations[t] = self.obs
+            with torch.no_grad():
+                obs_t = torch.from_numpy(self.obs)
+                dist = model.distribution(obs_t)
+                action = dist.sample()
+                log_probs[t] = model.log_prob(dist, action)
+                values[t] = model.value(obs_t).numpy()
+            actions[t] = action
+            r, terminated, truncated, ok = self._step(action)
+            if truncated.any():
+                with torch.no_grad():
+                    final_values = model.value(torch.from_numpy(self.final_obs)).numpy()
+                r = bootstrap_truncated(r, truncated, terminated, final_values, gamma)
+            rewards[t], ends[t], valid[t] = r, terminated | truncated, ok
+        with torch.no_grad():
+            last_values = model.value(torch.from_numpy(self.obs)).numpy()
+        # An autoreset step's "next state" is a new episode: cut the recursion there as well.
+        advantages, returns = compute_gae(rewards, values, ends | (valid == 0), last_values, gamma, gae_lambda)
+        flat = (n_steps * self.n,)
+        return Rollout(
+            observations=torch.from_numpy(observations.reshape(*flat, obs_dim)),
+            actions=actions.reshape(*flat, *actions.shape[2:]),
+            log_probs=log_probs.reshape(flat),
+            advantages=torch.from_numpy(advantages.reshape(flat)),
+            returns=torch.from_numpy(returns.reshape(flat)),
+            values=torch.from_numpy(values.reshape(flat)),
+            valid=torch.from_numpy(valid.reshape(flat)),
+        )
