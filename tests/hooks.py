@@ -23,5 +23,8 @@ class RecordingHooks:
     def should_stop(self):
         return self.stop_after_timesteps is not None and self.timesteps >= self.stop_after_timesteps
 
+    def checkpoint_before_stop(self):
+        return self.stop_after_timesteps is not None
+
     def of_kind(self, kind):
         return [m for m in self.metrics if m[0] == kind]

@@ -85,7 +85,7 @@ def test_same_seed_gives_the_identical_metric_stream():
         config = TrainingConfig("ppo", "CartPole-v1", {}, hp_for("ppo", "CartPole-v1"), seed=seed,
                                 total_timesteps=3000, eval_every_timesteps=1000, eval_episodes=3)
         run_training(config, hooks)
-        return [(k, t, e, {n: v for n, v in vals.items() if n != "steps_per_second"})
+        return [(k, t, e, {n: v for n, v in vals.items() if n not in ("steps_per_second", "eval_seconds")})
                 for k, t, e, vals in hooks.metrics]
 
     first, again, other = stream(7), stream(7), stream(8)

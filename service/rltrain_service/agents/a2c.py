@@ -67,7 +67,7 @@ class A2C(Agent):
     def learn(self, ctx: TrainingContext) -> None:
         hp, model = self.hp, self.model
         envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, hp.n_envs)
-        collector = VectorCollector(envs, model, ctx, self.seed)
+        collector = VectorCollector(envs, model, ctx, ctx.env_seed(self.seed))
         updates = 0
         while not ctx.done:
             lr = hp.learning_rate * ((1.0 - ctx.budget_used) if hp.anneal_lr else 1.0)

@@ -51,6 +51,10 @@ class TrainingHooks(Protocol):
 
     def should_stop(self) -> bool: ...
 
+    def checkpoint_before_stop(self) -> bool:
+        """After a stop request: save a resumable checkpoint first (shutdown, pause) or not (cancel)."""
+        ...
+
 
 @dataclass
 class TrainingResult:
@@ -114,6 +118,30 @@ class Agent(ABC):
     def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
         """Restore what ``policy_tensors`` saved."""
 
+    def training_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Everything beyond the policy that resuming needs (optimizer, buffers, RNG), as tensors + JSON.
+
+        Names of tensors start with ``state.``. The default holds the random generators and, when the agent
+        has one, ``self.optimizer``.
+        """
+        from rltrain_service.agents.state import optimizer_state, rng_state
+
+        tensors, rng_meta = rng_state(self.rng)
+        meta: dict[str, Any] = {"rng": rng_meta}
+        optimizer = getattr(self, "optimizer", None)
+        if optimizer is not None:
+            opt_tensors, meta["optimizer"] = optimizer_state("optimizer", optimizer)
+            tensors.update(opt_tensors)
+        return {f"state.{k}": v for k, v in tensors.items()}, meta
+
+    def load_training_state(self, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+        from rltrain_service.agents.state import load_optimizer_state, load_rng_state
+
+        own = {k.removeprefix("state."): v for k, v in tensors.items() if k.startswith("state.")}
+        load_rng_state(self.rng, own, meta["rng"])
+        if "optimizer" in meta:
+            load_optimizer_state("optimizer", self.optimizer, own, meta["optimizer"])
+
 
 class TrainingContext:
     """Counts steps and episodes, runs evaluations and checkpoints when due, and says when to stop."""
@@ -140,6 +168,30 @@ class TrainingContext:
         self._last_poll = time.monotonic()
         self._sps_mark = (time.monotonic(), 0)
         self._evaluated_at = -1
+        self.eval_seconds = 0.0  # wall time spent evaluating, so benchmarks can take it off the clock
+
+    def env_seed(self, seed: int) -> int:
+        """The seed for an agent's first env reset: the job's seed, moved on when resuming."""
+        return seed + self.timesteps
+
+    def state(self) -> dict[str, Any]:
+        """The counters a resumed run continues from (JSON)."""
+        return {
+            "timesteps": self.timesteps, "episodes": self.episodes, "recent_returns": list(self.recent_returns),
+            "last_eval_return": self.last_eval_return, "best_eval_return": self.best_eval_return,
+            "next_eval": self._next_eval, "next_checkpoint": self._next_checkpoint,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.timesteps = int(state["timesteps"])
+        self.episodes = int(state["episodes"])
+        self.recent_returns.extend(float(r) for r in state["recent_returns"])
+        self.last_eval_return = state["last_eval_return"]
+        self.best_eval_return = state["best_eval_return"]
+        self._next_eval = int(state["next_eval"])
+        self._next_checkpoint = int(state["next_checkpoint"])
+        self._evaluated_at = self.timesteps
+        self._sps_mark = (time.monotonic(), self.timesteps)
 
     @property
     def budget_used(self) -> float:
@@ -196,10 +248,14 @@ class TrainingContext:
         if self._evaluated_at == self.timesteps:
             return
         self._evaluated_at = self.timesteps
+        started = time.perf_counter()
         mean, std, length = self._evaluate()
+        duration = time.perf_counter() - started
+        self.eval_seconds += duration
         self.last_eval_return = mean
         self.hooks.metric("eval", self.timesteps, self.episodes,
-                          {"eval_return_mean": mean, "eval_return_std": std, "eval_length_mean": length})
+                          {"eval_return_mean": mean, "eval_return_std": std, "eval_length_mean": length,
+                           "eval_seconds": duration})
         if self.best_eval_return is None or mean > self.best_eval_return:
             self.best_eval_return = mean
             self._save_checkpoint("best", mean)

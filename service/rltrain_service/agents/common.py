@@ -116,6 +116,18 @@ class ReplayBuffer:
         self.position = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def state(self) -> dict[str, np.ndarray]:
+        """The filled part of the buffer, for checkpoints."""
+        n = self.size
+        return {"observations": self.observations[:n].copy(), "actions": self.actions[:n].copy(),
+                "rewards": self.rewards[:n].copy(), "next_observations": self.next_observations[:n].copy(),
+                "terminated": self.terminated[:n].copy()}
+
+    def load_state(self, arrays: dict[str, np.ndarray], position: int, size: int) -> None:
+        for name, values in arrays.items():
+            getattr(self, name)[:size] = values
+        self.position, self.size = position, size
+
     def sample(self, batch_size: int) -> ReplayBatch:
         idx = self._rng.integers(0, self.size, size=batch_size)
         return ReplayBatch(

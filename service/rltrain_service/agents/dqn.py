@@ -132,10 +132,12 @@ class DQN(Agent):
     def learn(self, ctx: TrainingContext) -> None:
         hp, rng = self.hp, self.rng
         schedule = hp.epsilon_schedule()
-        buffer = self.buffer = ReplayBuffer(hp.buffer_size, self.obs_dim, rng)
+        if self.buffer is None:
+            self.buffer = ReplayBuffer(hp.buffer_size, self.obs_dim, rng)
+        buffer = self.buffer
         env = ctx.make_env()
         env.action_space.seed(self.seed)
-        raw_obs, _ = env.reset(seed=self.seed)
+        raw_obs, _ = env.reset(seed=ctx.env_seed(self.seed))
         obs = encode_observations(self.observation_space, np.asarray(raw_obs)[None])[0]
         episode_return, length = 0.0, 0
         losses: list[float] = []
@@ -183,6 +185,20 @@ class DQN(Agent):
         spec = {"type": "mlp_q", "layers": layers, "activation": "relu", "observation": observation,
                 "n_actions": self.n_actions}
         return tensors, spec
+
+    def training_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        tensors, meta = super().training_state()
+        if self.buffer is not None:
+            tensors.update({f"state.replay.{k}": v for k, v in self.buffer.state().items()})
+            meta["replay"] = {"position": self.buffer.position, "size": self.buffer.size}
+        return tensors, meta
+
+    def load_training_state(self, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+        super().load_training_state(tensors, meta)
+        if "replay" in meta:
+            self.buffer = ReplayBuffer(self.hp.buffer_size, self.obs_dim, self.rng)
+            arrays = {k.removeprefix("state.replay."): v for k, v in tensors.items() if k.startswith("state.replay.")}
+            self.buffer.load_state(arrays, **meta["replay"])
 
     def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
         import_mlp(self.q_net, "q_net", tensors)

@@ -9,6 +9,7 @@ of every loss and it is not counted as an environment step.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -78,6 +79,21 @@ class ActorCritic(nn.Module):
         if self.continuous:
             return Normal(out, self.log_std.exp().expand_as(out))
         return Categorical(logits=out)
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(actions, their log-probabilities, state values) for a batch, without Distribution objects:
+        this runs once per vector step, where their construction and argument checks cost more than the
+        network itself."""
+        out = self.actor(obs)
+        if self.continuous:
+            noise = torch.randn_like(out)
+            actions = out + self.log_std.exp() * noise
+            log_probs = (-0.5 * noise**2 - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        else:
+            log_all = torch.log_softmax(out, dim=-1)
+            actions = torch.multinomial(log_all.exp(), 1).squeeze(1)
+            log_probs = log_all.gather(1, actions.unsqueeze(1)).squeeze(1)
+        return actions, log_probs, self.critic(obs).squeeze(-1)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
@@ -186,11 +202,8 @@ class VectorCollector:
         for t in range(n_steps):
             observations[t] = self.obs
             with torch.no_grad():
-                obs_t = torch.from_numpy(self.obs)
-                dist = model.distribution(obs_t)
-                action = dist.sample()
-                log_probs[t] = model.log_prob(dist, action)
-                values[t] = model.value(obs_t).numpy()
+                action, log_probs[t], value = model.sample(torch.from_numpy(self.obs))
+                values[t] = value.numpy()
             actions[t] = action
             r, terminated, truncated, ok = self._step(action)
             if truncated.any():

@@ -57,6 +57,9 @@ class PPO(Agent):
     observation_spaces = ("Box", "Discrete")
     action_spaces = ("Discrete", "Box")
     env_defaults = {
+        # The RL Zoo's CartPole settings with twice the environments and half the epochs: the same
+        # sample budget per update at half the gradient steps (see docs/benchmarks.md).
+        "CartPole-v1": {"n_envs": 16, "n_steps": 32, "batch_size": 256, "n_epochs": 10},
         "Pendulum-v1": {
             "n_envs": 4, "n_steps": 1024, "batch_size": 64, "n_epochs": 10, "learning_rate": 1e-3,
             "gamma": 0.9, "gae_lambda": 0.95, "clip_range": 0.2, "anneal_clip_range": False, "ent_coef": 0.0,
@@ -89,7 +92,7 @@ class PPO(Agent):
     def learn(self, ctx: TrainingContext) -> None:
         hp, model = self.hp, self.model
         envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, hp.n_envs)
-        collector = VectorCollector(envs, model, ctx, self.seed)
+        collector = VectorCollector(envs, model, ctx, ctx.env_seed(self.seed))
         generator = torch.Generator().manual_seed(self.seed)
         while not ctx.done:
             remaining = 1.0 - ctx.budget_used

@@ -126,7 +126,7 @@ class QLearning(Agent):
         schedule = hp.epsilon_schedule()
         env = ctx.make_env()
         env.action_space.seed(self.seed)
-        obs, _ = env.reset(seed=self.seed)
+        obs, _ = env.reset(seed=ctx.env_seed(self.seed))
         sarsa = hp.variant == "sarsa"
 
         def choose(state: int, epsilon: float) -> int:

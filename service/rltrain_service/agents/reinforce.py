@@ -77,7 +77,7 @@ class Reinforce(Agent):
         steps: list[tuple[np.ndarray, torch.Tensor, np.ndarray, np.ndarray]] = []
         while running.any() and len(steps) < self.hp.max_episode_steps and not ctx.stop_requested:
             with torch.no_grad():
-                action = model.distribution(torch.from_numpy(obs)).sample()
+                action, _, _ = model.sample(torch.from_numpy(obs))
             raw, env_rewards, terminated, truncated, _ = envs.step(model.env_actions(action))
             next_obs = encode_observations(self.observation_space, raw)
             env_rewards = np.asarray(env_rewards, dtype=np.float32) * running
@@ -107,7 +107,7 @@ class Reinforce(Agent):
     def learn(self, ctx: TrainingContext) -> None:
         hp, model = self.hp, self.model
         envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, hp.n_envs)
-        seed: int | None = self.seed
+        seed: int | None = ctx.env_seed(self.seed)
         updates = 0
         while not ctx.done:
             batch = self._play_episodes(envs, ctx, seed)

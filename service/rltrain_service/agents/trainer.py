@@ -48,7 +48,7 @@ def build_agent(config: TrainingConfig) -> Agent:
         env.close()
 
 
-def checkpoint_metadata(config: TrainingConfig, agent: Agent, policy_spec: dict[str, Any],
+def checkpoint_metadata(config: TrainingConfig, policy_spec: dict[str, Any],
                         timestep: int, episode: int, kind: str, eval_return: float | None) -> dict[str, Any]:
     return {
         "agent": config.agent,
@@ -65,8 +65,13 @@ def checkpoint_metadata(config: TrainingConfig, agent: Agent, policy_spec: dict[
     }
 
 
-def run_training(config: TrainingConfig, hooks: TrainingHooks) -> TrainingResult:
-    """Train to the end of the budget, a solved evaluation, or a stop request; return the outcome."""
+def run_training(config: TrainingConfig, hooks: TrainingHooks,
+                 resume: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None) -> TrainingResult:
+    """Train to the end of the budget, a solved evaluation, or a stop request; return the outcome.
+
+    ``resume`` is a checkpoint's (tensors, metadata): the run continues from its weights, optimizer,
+    buffers, random generators and counters. The episode that was in progress starts over.
+    """
     seed_everything(config.seed)
     entry = get_env_entry(config.env)
     agent = build_agent(config)
@@ -78,12 +83,22 @@ def run_training(config: TrainingConfig, hooks: TrainingHooks) -> TrainingResult
 
     def save(kind: str, eval_return: float | None) -> None:
         tensors, spec = agent.policy_tensors()
-        metadata = checkpoint_metadata(config, agent, spec, ctx.timesteps, ctx.episodes, kind, eval_return)
+        state_tensors, state = agent.training_state()
+        tensors.update(state_tensors)
+        metadata = checkpoint_metadata(config, spec, ctx.timesteps, ctx.episodes, kind, eval_return)
+        metadata.update(state=state, context=ctx.state())
         hooks.checkpoint(kind, ctx.timesteps, ctx.episodes, eval_return, tensors, metadata)
 
     ctx = TrainingContext(config, hooks, lambda: entry.make(config.env_kwargs), evaluate, save)
+    if resume is not None:
+        tensors, metadata = resume
+        agent.load_policy_tensors(tensors)
+        agent.load_training_state(tensors, metadata["state"])
+        ctx.restore(metadata["context"])
     try:
         agent.learn(ctx)
+        if ctx.stop_requested and hooks.checkpoint_before_stop():
+            save("periodic", None)
         if not ctx.stop_requested:
             if config.eval_every_timesteps:
                 ctx.evaluate()

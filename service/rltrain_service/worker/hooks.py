@@ -27,6 +27,7 @@ class JobHooks:
         self.flush_interval = flush_interval
         self.keep_last = keep_last
         self.stop = stop
+        self.stop_reason: str | None = None  # cancel | shutdown | lease_lost
         self.pending: list[NewEvent] = []
         self.timesteps = 0
         self.episodes = 0
@@ -58,6 +59,14 @@ class JobHooks:
 
     def should_stop(self) -> bool:
         return self.stop.is_set()
+
+    def request_stop(self, reason: str) -> None:
+        if self.stop_reason is None:
+            self.stop_reason = reason
+        self.stop.set()
+
+    def checkpoint_before_stop(self) -> bool:
+        return self.stop_reason == "shutdown"
 
     def flush(self) -> None:
         now = time.monotonic()

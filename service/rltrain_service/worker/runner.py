@@ -18,6 +18,7 @@ from rltrain_service.db.engine import Database
 from rltrain_service.jobs.queue import (
     Claim,
     LeaseLost,
+    add_log,
     claim_next_job,
     finish_job,
     heartbeat,
@@ -28,6 +29,7 @@ from rltrain_service.jobs.spec import training_config
 from rltrain_service.jobs.status import JobStatus
 from rltrain_service.settings import Settings
 from rltrain_service.worker.hooks import JobHooks
+from rltrain_service.worker.resume import latest_resume_point
 
 log = logging.getLogger("rltrain.worker")
 
@@ -35,26 +37,22 @@ log = logging.getLogger("rltrain.worker")
 class Heartbeat(threading.Thread):
     """Renews the lease and turns a cancel request or a lost lease into the stop flag."""
 
-    def __init__(self, db: Database, claim: Claim, settings: Settings, stop: threading.Event,
+    def __init__(self, db: Database, claim: Claim, settings: Settings, hooks: JobHooks,
                  shutdown: threading.Event):
         super().__init__(daemon=True, name=f"heartbeat-{claim.job_id}")
-        self.db, self.claim, self.settings, self.stop = db, claim, settings, stop
+        self.db, self.claim, self.settings, self.hooks = db, claim, settings, hooks
         self.shutdown = shutdown
         self.finished = threading.Event()
-        self.cancelled = False
-        self.lease_lost = False
 
     def run(self) -> None:
         while not self.finished.wait(self.settings.heartbeat_interval):
             if self.shutdown.is_set():
-                self.stop.set()
+                self.hooks.request_stop("shutdown")
             try:
                 if heartbeat(self.db, self.claim, self.settings.lease_seconds):
-                    self.cancelled = True
-                    self.stop.set()
+                    self.hooks.request_stop("cancel")
             except LeaseLost:
-                self.lease_lost = True
-                self.stop.set()
+                self.hooks.request_stop("lease_lost")
                 return
             except Exception:  # a transient database error: try again at the next beat
                 log.exception("heartbeat for %s failed", self.claim.job_id)
@@ -93,19 +91,25 @@ class Worker:
 
     def execute(self, claim: Claim) -> None:
         job = load_claimed_job(self.db, claim)
-        stop = threading.Event()
-        hooks = JobHooks(self.db, claim, self.settings.metrics_flush_interval, job.checkpoint_keep_last, stop)
-        beat = Heartbeat(self.db, claim, self.settings, stop, self.shutdown)
+        hooks = JobHooks(self.db, claim, self.settings.metrics_flush_interval, job.checkpoint_keep_last,
+                         threading.Event())
+        resume = latest_resume_point(self.db, job.id)
+        if resume is not None:
+            checkpoint_id, tensors, metadata = resume
+            hooks.timesteps, hooks.episodes = metadata["context"]["timesteps"], metadata["context"]["episodes"]
+            add_log(self.db, job.id, "info", f"attempt {claim.attempt} resumes from checkpoint {checkpoint_id} "
+                                             f"at timestep {hooks.timesteps}")
+        beat = Heartbeat(self.db, claim, self.settings, hooks, self.shutdown)
         beat.start()
         try:
-            result = run_training(training_config(job), hooks)
+            result = run_training(training_config(job), hooks, resume[1:] if resume else None)
             hooks.result.update(solved=result.solved, mean_return_last_100=result.mean_return_last_100)
             hooks.timesteps, hooks.episodes = result.timesteps, result.episodes
             hooks.flush()
         except LeaseLost:
             raise
         except Exception as exc:
-            if beat.lease_lost:
+            if hooks.stop_reason == "lease_lost":
                 raise LeaseLost(claim.job_id) from exc
             message = f"{type(exc).__name__}: {exc}"
             log.error("job %s failed: %s\n%s", claim.job_id, message, traceback.format_exc())
@@ -115,12 +119,13 @@ class Worker:
         finally:
             beat.finished.set()
             beat.join()
-        if beat.lease_lost:
+        if hooks.stop_reason == "lease_lost":
             raise LeaseLost(claim.job_id)
         if not result.stopped:
             finish_job(self.db, claim, JobStatus.SUCCEEDED)
-        elif beat.cancelled:
+        elif hooks.stop_reason == "cancel":
             finish_job(self.db, claim, JobStatus.CANCELLED)
         else:
-            # Shutting down: hand the job back to the queue rather than leave it running with nobody on it.
+            # Shutting down: the trainer saved a checkpoint; the job goes back to the queue at once and the
+            # next worker resumes from it.
             finish_job(self.db, claim, JobStatus.QUEUED)

@@ -1,0 +1,52 @@
+"""Training state as data: torch modules, optimizers and random generators to and from numpy arrays
+plus JSON, so a requeued job resumes exactly where its checkpoint left it, without pickle."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def module_state(prefix: str, module: torch.nn.Module) -> dict[str, np.ndarray]:
+    return {f"{prefix}.{k}": v.detach().cpu().numpy().copy() for k, v in module.state_dict().items()}
+
+
+def load_module_state(prefix: str, module: torch.nn.Module, tensors: dict[str, np.ndarray]) -> None:
+    own = module.state_dict()
+    module.load_state_dict({k: torch.from_numpy(np.array(tensors[f"{prefix}.{k}"])) for k in own})
+
+
+def optimizer_state(prefix: str, optimizer: torch.optim.Optimizer) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Per-parameter buffers as tensors; the hyperparameter groups as JSON."""
+    sd = optimizer.state_dict()
+    tensors: dict[str, np.ndarray] = {}
+    keys: dict[str, list[str]] = {}
+    for index, buffers in sd["state"].items():
+        keys[str(index)] = sorted(buffers)
+        for name, value in buffers.items():
+            array = value.detach().cpu().numpy() if torch.is_tensor(value) else np.asarray(value)
+            tensors[f"{prefix}.{index}.{name}"] = np.array(array, copy=True)
+    groups = [{k: v for k, v in g.items()} for g in sd["param_groups"]]
+    return tensors, {"param_groups": groups, "keys": keys}
+
+
+def load_optimizer_state(prefix: str, optimizer: torch.optim.Optimizer, tensors: dict[str, np.ndarray],
+                         meta: dict[str, Any]) -> None:
+    state = {
+        int(index): {name: torch.from_numpy(np.array(tensors[f"{prefix}.{index}.{name}"])) for name in names}
+        for index, names in meta["keys"].items()
+    }
+    groups = [dict(g, betas=tuple(g["betas"])) if "betas" in g else dict(g) for g in meta["param_groups"]]
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+def rng_state(rng: np.random.Generator) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The numpy generator (JSON) and torch's global generator (a byte tensor)."""
+    return {"rng.torch": torch.get_rng_state().numpy().copy()}, {"numpy": rng.bit_generator.state}
+
+
+def load_rng_state(rng: np.random.Generator, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    rng.bit_generator.state = meta["numpy"]
+    torch.set_rng_state(torch.from_numpy(np.array(tensors["rng.torch"], dtype=np.uint8)))

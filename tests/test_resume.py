@@ -1,0 +1,58 @@
+"""Resuming from a checkpoint: weights, optimizer, replay buffer, random generators and counters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rltrain._checkpoint import read_checkpoint, write_checkpoint
+from rltrain_service.agents.base import TrainingConfig, TrainingContext
+from rltrain_service.agents.trainer import build_agent, run_training
+from tests.hooks import RecordingHooks
+from tests.test_catalogue import hp_for
+
+AGENT_ENVS = [("dqn", "CartPole-v1"), ("ppo", "CartPole-v1"), ("a2c", "CartPole-v1"),
+              ("reinforce", "CartPole-v1"), ("q_learning", "GridWorld-v0"), ("ppo", "Pendulum-v1")]
+
+
+@pytest.fixture(autouse=True)
+def one_thread_and_eager_polling(monkeypatch):
+    torch.set_num_threads(1)
+    # poll the stop flag on every step, so a tiny run cannot finish between two polls
+    monkeypatch.setattr(TrainingContext, "_POLL_SECONDS", 0.0)
+
+
+def config_for(agent, env, budget):
+    return TrainingConfig(agent, env, {}, hp_for(agent, env), seed=5, total_timesteps=budget,
+                          eval_every_timesteps=400, eval_episodes=2)
+
+
+@pytest.mark.parametrize("agent, env", AGENT_ENVS, ids=[f"{a}-{e}" for a, e in AGENT_ENVS])
+def test_stop_checkpoint_resume_continues_counters_and_state(agent, env):
+    config = config_for(agent, env, 1500)
+    first = RecordingHooks(stop_after_timesteps=600)
+    stopped = run_training(config, first)
+    assert stopped.stopped and 600 <= stopped.timesteps < 1500
+    last = first.checkpoints[-1]
+    assert last["kind"] == "periodic" and last["timestep"] == stopped.timesteps
+    # through bytes, as the worker reads it back from the database
+    checkpoint = read_checkpoint(write_checkpoint(last["tensors"], last["metadata"]))
+
+    restored = build_agent(config)
+    restored.load_policy_tensors(checkpoint.tensors)
+    restored.load_training_state(checkpoint.tensors, checkpoint.metadata["state"])
+    again, _ = restored.training_state()
+    for name, value in last["tensors"].items():
+        if name.startswith("state."):
+            np.testing.assert_array_equal(again[name], value, err_msg=name)
+
+    second = RecordingHooks()
+    result = run_training(config, second, resume=(checkpoint.tensors, checkpoint.metadata))
+    assert result.timesteps >= 1500 and not result.stopped
+    steps = [m[1] for m in second.metrics]
+    assert steps and min(steps) > stopped.timesteps  # continues, never back to zero
+    assert result.episodes >= stopped.episodes
+    assert second.checkpoints[-1]["kind"] == "final"
+    if agent == "dqn":
+        assert checkpoint.metadata["state"]["replay"]["size"] == stopped.timesteps
