@@ -103,13 +103,14 @@ def main() -> None:
     if not args.skip_service:
         service = [S.through_service(s) for s in seeds[:3]]
         local = [S.in_process(s) for s in seeds[:3]]
+        ratio_service = statistics.median(s[0] / x for s, x in zip(service, local, strict=True))
         lines += [
             "",
             f"Through the service (`rltrain serve --workers 1`, submit -> terminal event, {S.SUBSCRIBERS} WebSocket",
             "subscribers attached) against the same PPO job in-process, wall seconds per seed:",
             "",
             f"- service: {', '.join(fmt(s[0], 2) for s in service)}; "
-            f"in-process: {', '.join(fmt(x, 2) for x in local)}; median ratio {fmt(statistics.median(s[0] / x for s, x in zip(service, local, strict=True)), 3)} "
+            f"in-process: {', '.join(fmt(x, 2) for x in local)}; median ratio {fmt(ratio_service, 3)} "
             f"(every subscriber saw at least {min(s[1] for s in service)} events).",
         ]
     report = "\n".join(lines) + "\n"
