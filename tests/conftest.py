@@ -82,11 +82,19 @@ def app(settings):
 
 
 @pytest.fixture
-def api(app):
-    """Starlette's TestClient over the real app (lifespan included)."""
+def api_key(db) -> str:
+    """A real API key for user ``alice``."""
+    from rltrain_service.auth import create_key
+
+    return create_key(db, "alice")[1]
+
+
+@pytest.fixture
+def api(app, api_key):
+    """Starlette's TestClient over the real app (lifespan included), sending alice's key."""
     from fastapi.testclient import TestClient
 
-    with TestClient(app) as client:
+    with TestClient(app, headers={"Authorization": f"Bearer {api_key}"}) as client:
         yield client
 
 

@@ -19,4 +19,4 @@ def gridworld_spec(**overrides: Any) -> dict[str, Any]:
 
 def add_job(db: Database, **overrides: Any):
     spec = JobCreate.model_validate(gridworld_spec(**overrides))
-    return create_job(db, spec, resolve_job(spec, Settings()))
+    return create_job(db, spec, resolve_job(spec, Settings()))[0]

@@ -21,6 +21,8 @@ from rltrain import AsyncClient, Client, NotFound
 from rltrain_service.envs.gridworld import GridWorldEnv
 
 REPO = Path(__file__).resolve().parents[1]
+OPERATOR_KEY = "rlt_test-operator-key-for-e2e"
+AUTH = {"Authorization": f"Bearer {OPERATOR_KEY}"}
 pytestmark = pytest.mark.timeout(240)
 
 
@@ -42,6 +44,7 @@ def server(tmp_path_factory):
         "RLTRAIN_POLL_INTERVAL": "0.1",
         "RLTRAIN_EVENTS_POLL_INTERVAL": "0.05",
         "PYTHONPATH": str(REPO),
+        "RLTRAIN_API_KEY": OPERATOR_KEY,
     }
     env.pop("RLTRAIN_DATABASE_URL", None)
     log = open(data_dir / "serve.log", "w")
@@ -71,7 +74,7 @@ def server(tmp_path_factory):
 
 @pytest.fixture
 def client(server):
-    with Client(server["url"]) as c:
+    with Client(server["url"], api_key=OPERATOR_KEY) as c:
         yield c
 
 
@@ -82,22 +85,22 @@ def ws_url(server, job_id, after):
 def test_http_submit_and_websocket_replay_across_a_dropped_connection(server):
     spec = {"agent": "q_learning", "env": "CartPole-v1", "total_timesteps": 5_000_000, "seed": 3,
             "eval": {"every_timesteps": 20_000, "episodes": 3}}
-    response = httpx.post(f"{server['url']}/api/v1/jobs", json=spec)
+    response = httpx.post(f"{server['url']}/api/v1/jobs", json=spec, headers=AUTH)
     assert response.status_code == 201
     job_id = response.json()["id"]
 
     first: list[dict] = []
-    with connect(ws_url(server, job_id, 0)) as ws:
+    with connect(ws_url(server, job_id, 0), additional_headers=AUTH) as ws:
         while len(first) < 40:
             first.append(json.loads(ws.recv(timeout=60)))
     # The socket was dropped while the job runs; pick up from the last seq seen.
-    assert httpx.get(f"{server['url']}/api/v1/jobs/{job_id}").json()["status"] in ("queued", "running")
+    assert httpx.get(f"{server['url']}/api/v1/jobs/{job_id}", headers=AUTH).json()["status"] in ("queued", "running")
     rest: list[dict] = []
-    with connect(ws_url(server, job_id, first[-1]["seq"])) as ws:
+    with connect(ws_url(server, job_id, first[-1]["seq"]), additional_headers=AUTH) as ws:
         for message in ws:
             rest.append(json.loads(message))
             if len(rest) == 300:  # enough live events: end the job so the stream closes
-                assert httpx.post(f"{server['url']}/api/v1/jobs/{job_id}/cancel").status_code == 202
+                assert httpx.post(f"{server['url']}/api/v1/jobs/{job_id}/cancel", headers=AUTH).status_code == 202
         assert ws.close_code == 1000
     events = first + rest
     seqs = [e["seq"] for e in events]
@@ -110,7 +113,7 @@ def test_http_submit_and_websocket_replay_across_a_dropped_connection(server):
     metric = next(e for e in events if e["type"] == "metric")
     assert metric["data"]["seq"] == metric["seq"] and metric["data"]["kind"] in ("episode", "train", "eval")
 
-    with connect(ws_url(server, job_id, 0)) as ws:  # a full replay of the finished job is the same stream
+    with connect(ws_url(server, job_id, 0), additional_headers=AUTH) as ws:  # a full replay of the finished job is the same stream
         replay = [json.loads(m) for m in ws]
     assert [e["seq"] for e in replay] == seqs
 
@@ -142,7 +145,7 @@ def test_sdk_submit_events_wait_metrics_download_load_policy_act(server, client,
 
 def test_async_client_follows_events(server):
     async def main():
-        async with AsyncClient(server["url"]) as client:
+        async with AsyncClient(server["url"], api_key=OPERATOR_KEY) as client:
             job = await client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=200, seed=1)
             seqs = [event.seq async for event in client.events(job.id)]
             finished = await client.wait(job.id, timeout=60)
@@ -185,7 +188,7 @@ def test_failing_job_ends_failed_and_the_worker_carries_on(client):
 
 
 def run_cli(server, *args, timeout=120):
-    env = {**os.environ, "RLTRAIN_API_URL": server["url"], "COLUMNS": "200"}
+    env = {**os.environ, "RLTRAIN_API_URL": server["url"], "RLTRAIN_API_KEY": OPERATOR_KEY, "COLUMNS": "200"}
     return subprocess.run([sys.executable, "-m", "rltrain.cli", *args], env=env, capture_output=True, text=True,
                           timeout=timeout)
 
@@ -213,7 +216,7 @@ def test_cli_submit_follow_status_list_cancel_download(server, tmp_path):
 def test_many_idle_subscribers_do_not_hold_a_job_back(server, client):
     job = client.submit(agent="q_learning", env="CartPole-v1", total_timesteps=60_000, seed=5,
                         eval={"every_timesteps": 20_000, "episodes": 2})
-    sockets = [connect(ws_url(server, job.id, 0)) for _ in range(10)]  # opened, never read while it trains
+    sockets = [connect(ws_url(server, job.id, 0), additional_headers=AUTH) for _ in range(10)]  # opened, never read while it trains
     try:
         done = client.wait(job.id, timeout=120)
         assert done.status == "succeeded"

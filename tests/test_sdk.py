@@ -55,11 +55,11 @@ def test_trained_job_through_the_sdk(sdk, run_queue):
     assert "GridWorld-v0" in {e["id"] for e in sdk.envs()}
 
 
-def test_async_client_in_process(app, run_queue):
+def test_async_client_in_process(app, run_queue, api_key):
     async def main():
         async with app.router.lifespan_context(app):
             transport = httpx.ASGITransport(app=app)
-            async with AsyncClient("http://testserver", transport=transport) as client:
+            async with AsyncClient("http://testserver", api_key=api_key, transport=transport) as client:
                 job = await client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=100, seed=2)
                 await asyncio.to_thread(run_queue)
                 done = await client.wait(job.id, timeout=5)
@@ -74,5 +74,5 @@ def test_async_client_in_process(app, run_queue):
 
 
 def test_unreachable_server_is_a_transport_error():
-    with Client("http://127.0.0.1:9", timeout=2) as client, pytest.raises(TransportError):
+    with Client("http://127.0.0.1:9", timeout=2, max_retries=0) as client, pytest.raises(TransportError):
         client.health()

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import time
+import uuid
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 
-from rltrain._base import API_PREFIX, BaseClient, metric_params
+from rltrain._base import API_PREFIX, RETRY_STATUSES, BaseClient, metric_params
 from rltrain._errors import Timeout, TransportError
 from rltrain._models import Checkpoint, Event, Job, JobPage, Metric
 
@@ -19,8 +20,9 @@ class AsyncClient(BaseClient):
     """Async twin of ``Client``. ``transport=httpx.ASGITransport(app)`` runs against an app in-process."""
 
     def __init__(self, base_url: str | None = None, *, api_key: str | None = None, timeout: float = 30.0,
-                 http_client: httpx.AsyncClient | None = None, transport: httpx.AsyncBaseTransport | None = None):
-        super().__init__(base_url, api_key)
+                 http_client: httpx.AsyncClient | None = None, transport: httpx.AsyncBaseTransport | None = None,
+                 max_retries: int = 5):
+        super().__init__(base_url, api_key, max_retries)
         self._http = http_client or httpx.AsyncClient(base_url=self.base_url, timeout=timeout, transport=transport)
         self._http.headers.update(self.headers)
 
@@ -33,19 +35,33 @@ class AsyncClient(BaseClient):
     async def __aexit__(self, *exc: object) -> None:
         await self.aclose()
 
-    async def _request(self, method: str, path: str, **kwargs: Any) -> Any:
+    async def _request(self, method: str, path: str, *, retry: bool | None = None, **kwargs: Any) -> Any:
+        """One API call. GETs and submissions (which carry an Idempotency-Key) are retried on transient
+        failures: connection errors, 429 (after its Retry-After) and 502/503/504."""
         url = path if path.startswith("/healthz") else f"{API_PREFIX}{path}"
-        try:
-            response = await self._http.request(method, url, **kwargs)
-        except httpx.TransportError as exc:
-            raise TransportError(f"{method} {url}: {exc}") from exc
-        return self.parse(response)
+        retry = method == "GET" if retry is None else retry
+        for attempt in range(self.max_retries + 1 if retry else 1):
+            last = attempt >= self.max_retries or not retry
+            try:
+                response = await self._http.request(method, url, **kwargs)
+            except httpx.TransportError as exc:
+                if last:
+                    raise TransportError(f"{method} {url}: {exc}") from exc
+                await asyncio.sleep(self.backoff(attempt, None))
+                continue
+            if last or response.status_code not in RETRY_STATUSES:
+                return self.parse(response)
+            await asyncio.sleep(self.backoff(attempt, response.headers.get("retry-after")))
+        raise AssertionError("unreachable")
 
     async def health(self) -> dict[str, Any]:
         return await self._request("GET", "/healthz")
 
-    async def submit(self, **fields: Any) -> Job:
-        return Job.model_validate(await self._request("POST", "/jobs", json=self.submit_body(fields)))
+    async def submit(self, *, idempotency_key: str | None = None, **fields: Any) -> Job:
+        """Submit a job; retried safely under one Idempotency-Key (generated unless given)."""
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+        body = self.submit_body(fields)
+        return Job.model_validate(await self._request("POST", "/jobs", json=body, headers=headers, retry=True))
 
     async def get(self, job_id: str) -> Job:
         return Job.model_validate(await self._request("GET", f"/jobs/{job_id}"))
@@ -58,6 +74,12 @@ class AsyncClient(BaseClient):
 
     async def cancel(self, job_id: str) -> Job:
         return Job.model_validate(await self._request("POST", f"/jobs/{job_id}/cancel"))
+
+    async def pause(self, job_id: str) -> Job:
+        return Job.model_validate(await self._request("POST", f"/jobs/{job_id}/pause"))
+
+    async def resume(self, job_id: str) -> Job:
+        return Job.model_validate(await self._request("POST", f"/jobs/{job_id}/resume"))
 
     async def wait(self, job_id: str, timeout: float = 600.0, poll_interval: float = 1.0) -> Job:
         deadline = time.monotonic() + timeout

@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlencode, urlsplit, urlunsplit
 
 import httpx
 
-from rltrain._errors import NotFound, RLTrainError, error_for
+from rltrain._errors import NotFound, RLTrainError, Unauthorized, error_for
 
 DEFAULT_API_URL = "http://127.0.0.1:8000"
 API_PREFIX = "/api/v1"
+WS_CLOSE_UNAUTHORIZED = 4401
 WS_CLOSE_NOT_FOUND = 4404
 
 SUBMIT_FIELDS = frozenset({
@@ -20,10 +22,21 @@ SUBMIT_FIELDS = frozenset({
 })
 
 
+RETRY_STATUSES = frozenset({429, 502, 503, 504})
+
+
 class BaseClient:
-    def __init__(self, base_url: str | None, api_key: str | None):
+    def __init__(self, base_url: str | None, api_key: str | None, max_retries: int = 5):
+        self.max_retries = max_retries
         self.base_url = (base_url or os.environ.get("RLTRAIN_API_URL") or DEFAULT_API_URL).rstrip("/")
-        self.api_key = api_key if api_key is not None else os.environ.get("RLTRAIN_API_KEY")
+        self.api_key = api_key if api_key is not None else discover_api_key()
+
+    @staticmethod
+    def backoff(attempt: int, retry_after: str | None) -> float:
+        """Seconds before retry ``attempt``: the server's Retry-After when it gave one, else exponential."""
+        if retry_after and retry_after.isdigit():
+            return min(float(retry_after), 60.0)
+        return min(0.2 * 2**attempt, 5.0)
 
     @property
     def headers(self) -> dict[str, str]:
@@ -70,8 +83,23 @@ class BaseClient:
 
     @staticmethod
     def not_found_on_close(job_id: str, code: int | None) -> RLTrainError | None:
+        """The error a refusing close code stands for, or None."""
         if code == WS_CLOSE_NOT_FOUND:
             return NotFound(404, "not_found", f"job '{job_id}' not found")
+        if code == WS_CLOSE_UNAUTHORIZED:
+            return Unauthorized(401, "unauthorized", "a valid API key is required")
+        return None
+
+
+def discover_api_key() -> str | None:
+    """``RLTRAIN_API_KEY``, else the key ``rltrain serve`` saved in the data dir on this machine."""
+    key = os.environ.get("RLTRAIN_API_KEY")
+    if key:
+        return key
+    path = Path(os.environ.get("RLTRAIN_DATA_DIR") or "./rltrain-data") / "api_key"
+    try:
+        return path.read_text().strip() or None
+    except OSError:
         return None
 
 

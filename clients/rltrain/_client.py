@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import time
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 
-from rltrain._base import API_PREFIX, BaseClient, metric_params
+from rltrain._base import API_PREFIX, RETRY_STATUSES, BaseClient, metric_params
 from rltrain._errors import Timeout, TransportError
 from rltrain._models import Checkpoint, Event, Job, JobPage, Metric
 
@@ -22,8 +23,9 @@ class Client(BaseClient):
     """
 
     def __init__(self, base_url: str | None = None, *, api_key: str | None = None, timeout: float = 30.0,
-                 http_client: httpx.Client | None = None, transport: httpx.BaseTransport | None = None):
-        super().__init__(base_url, api_key)
+                 http_client: httpx.Client | None = None, transport: httpx.BaseTransport | None = None,
+                 max_retries: int = 5):
+        super().__init__(base_url, api_key, max_retries)
         self._http = http_client or httpx.Client(base_url=self.base_url, timeout=timeout, transport=transport)
         self._http.headers.update(self.headers)
 
@@ -36,20 +38,37 @@ class Client(BaseClient):
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _request(self, method: str, path: str, **kwargs: Any) -> Any:
+    def _request(self, method: str, path: str, *, retry: bool | None = None, **kwargs: Any) -> Any:
+        """One API call. GETs and submissions (which carry an Idempotency-Key) are retried on transient
+        failures: connection errors, 429 (after its Retry-After) and 502/503/504."""
         url = path if path.startswith("/healthz") else f"{API_PREFIX}{path}"
-        try:
-            response = self._http.request(method, url, **kwargs)
-        except httpx.TransportError as exc:
-            raise TransportError(f"{method} {url}: {exc}") from exc
-        return self.parse(response)
+        retry = method == "GET" if retry is None else retry
+        for attempt in range(self.max_retries + 1 if retry else 1):
+            last = attempt >= self.max_retries or not retry
+            try:
+                response = self._http.request(method, url, **kwargs)
+            except httpx.TransportError as exc:
+                if last:
+                    raise TransportError(f"{method} {url}: {exc}") from exc
+                time.sleep(self.backoff(attempt, None))
+                continue
+            if last or response.status_code not in RETRY_STATUSES:
+                return self.parse(response)
+            time.sleep(self.backoff(attempt, response.headers.get("retry-after")))
+        raise AssertionError("unreachable")
 
     def health(self) -> dict[str, Any]:
         return self._request("GET", "/healthz")
 
-    def submit(self, **fields: Any) -> Job:
-        """Submit a job; takes every field of JobCreate as a keyword argument."""
-        return Job.model_validate(self._request("POST", "/jobs", json=self.submit_body(fields)))
+    def submit(self, *, idempotency_key: str | None = None, **fields: Any) -> Job:
+        """Submit a job; takes every field of JobCreate as a keyword argument.
+
+        The request carries an Idempotency-Key (generated unless given), so the retries after a
+        transient failure never create a second job.
+        """
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+        body = self.submit_body(fields)
+        return Job.model_validate(self._request("POST", "/jobs", json=body, headers=headers, retry=True))
 
     def get(self, job_id: str) -> Job:
         return Job.model_validate(self._request("GET", f"/jobs/{job_id}"))
@@ -62,6 +81,13 @@ class Client(BaseClient):
 
     def cancel(self, job_id: str) -> Job:
         return Job.model_validate(self._request("POST", f"/jobs/{job_id}/cancel"))
+
+    def pause(self, job_id: str) -> Job:
+        """Pause a job (it checkpoints and stops); ``resume()`` continues it from there."""
+        return Job.model_validate(self._request("POST", f"/jobs/{job_id}/pause"))
+
+    def resume(self, job_id: str) -> Job:
+        return Job.model_validate(self._request("POST", f"/jobs/{job_id}/resume"))
 
     def wait(self, job_id: str, timeout: float = 600.0, poll_interval: float = 1.0) -> Job:
         """Poll until the job finishes; raise ``Timeout`` after ``timeout`` seconds."""

@@ -57,13 +57,51 @@ def main(ctx: click.Context, api_url: str | None, api_key: str | None) -> None:
 @click.option("--host", default=None, help="Interface to bind (default 127.0.0.1).")
 @click.option("--port", type=int, default=None, help="Port (default 8000).")
 @click.option("--workers", type=click.IntRange(0, 256), default=None, help="Worker processes to start (default 2).")
-def serve(host: str | None, port: int | None, workers: int | None) -> None:
+@click.option("--no-auth", is_flag=True, help="No API keys (only when binding a loopback address).")
+def serve(host: str | None, port: int | None, workers: int | None, no_auth: bool) -> None:
     """Run migrations, start the API and N worker processes on this machine."""
     try:
         from rltrain_service.cli import serve as run_serve
     except ImportError:
         raise click.ClickException("`serve` needs the service: pip install rltrain-service") from None
-    run_serve(host=host, port=port, workers=workers)
+    run_serve(host=host, port=port, workers=workers, no_auth=no_auth)
+
+
+@main.group()
+def keys() -> None:
+    """Manage API keys (on the server's database; needs the service package)."""
+
+
+def _keys(*args, **kwargs) -> None:
+    try:
+        from rltrain_service.cli import keys as run_keys
+    except ImportError:
+        raise click.ClickException("`keys` needs the service: pip install rltrain-service") from None
+    try:
+        run_keys(*args, **kwargs)
+    except Exception as exc:  # a domain error (unknown key id, bad user name) is the user's to fix
+        raise click.ClickException(str(exc)) from None
+
+
+@keys.command("create")
+@click.option("--user", default="default", help="The user the key acts as; jobs belong to users.")
+@click.option("--name", default=None, help="A label for the key.")
+def keys_create(user: str, name: str | None) -> None:
+    """Create a key and print it (once)."""
+    _keys("create", user=user, name=name)
+
+
+@keys.command("list")
+def keys_list() -> None:
+    """List keys (ids, users, prefixes; never the secrets)."""
+    _keys("list")
+
+
+@keys.command("revoke")
+@click.argument("key_id")
+def keys_revoke(key_id: str) -> None:
+    """Revoke a key by id; it stops working at once."""
+    _keys("revoke", key_id=key_id)
 
 
 @main.command()

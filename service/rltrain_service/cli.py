@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import signal
 import threading
@@ -10,22 +11,45 @@ from rltrain_service.db.migrate import upgrade_to_head
 from rltrain_service.settings import Settings
 
 
-def serve(host: str | None = None, port: int | None = None, workers: int | None = None) -> None:
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def serve(host: str | None = None, port: int | None = None, workers: int | None = None,
+          no_auth: bool = False) -> None:
     """Upgrade the database, start the worker processes, then run the API until interrupted."""
     import uvicorn
 
     from rltrain_service.api.app import create_app
+    from rltrain_service.auth import ensure_first_key
+    from rltrain_service.db.engine import Database
     from rltrain_service.worker.processes import WorkerPool
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    overrides = {k: v for k, v in {"host": host, "port": port, "workers": workers}.items() if v is not None}
+    overrides: dict = {k: v for k, v in {"host": host, "port": port, "workers": workers}.items() if v is not None}
+    if no_auth:
+        overrides["auth"] = False
     settings = Settings(**overrides)
+    if not settings.auth and not is_loopback(settings.host):
+        raise SystemExit(f"rltrain: refusing to serve {settings.host} without auth; --no-auth is for loopback only")
     upgrade_to_head(settings.resolved_database_url())
+    db = Database(settings.resolved_database_url())
+    try:
+        secret = ensure_first_key(db, settings)
+    finally:
+        db.dispose()
+    if secret:
+        print(f"rltrain: created an API key for user 'default' (shown once, saved to {settings.key_file}, "
+              f"mode 0600; the CLI and SDK on this machine find it there):\n\n    {secret}\n", flush=True)
     pool = WorkerPool(settings, settings.workers)
     if settings.workers:
         pool.start()
     print(f"rltrain: API on http://{settings.host}:{settings.port} (docs at /docs), "
-          f"{settings.workers} worker(s), database {settings.resolved_database_url()}", flush=True)
+          f"{settings.workers} worker(s), auth {'on' if settings.auth else 'OFF'}, "
+          f"database {settings.resolved_database_url()}", flush=True)
     try:
         uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
     finally:
@@ -48,3 +72,26 @@ def worker(concurrency: int = 1) -> None:
     while not stop.wait(0.5):
         pass
     pool.stop()
+
+
+def keys(action: str, user: str | None = None, name: str | None = None, key_id: str | None = None) -> None:
+    """``rltrain keys create / list / revoke`` against the configured database."""
+    from rltrain_service.auth import create_key, list_keys, revoke_key
+    from rltrain_service.db.engine import Database
+
+    settings = Settings()
+    upgrade_to_head(settings.resolved_database_url())
+    db = Database(settings.resolved_database_url())
+    try:
+        if action == "create":
+            row, secret = create_key(db, user or "default", name)
+            print(f"{row.id} for user '{row.user}' (shown once, store it safely):\n{secret}")
+        elif action == "list":
+            for row in list_keys(db):
+                state = f"revoked {row.revoked_at:%Y-%m-%d %H:%M}" if row.revoked_at else "active"
+                print(f"{row.id}\t{row.user}\t{row.prefix}...\t{state}\t{row.name or ''}")
+        else:
+            row = revoke_key(db, key_id or "")
+            print(f"{row.id} revoked")
+    finally:
+        db.dispose()

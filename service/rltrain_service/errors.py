@@ -2,10 +2,12 @@
 with the class's HTTP status, in one exception handler.
 
     ServiceError
+    ├── Unauthorized        401 unauthorized
     ├── NotFound            404 not_found
     ├── Conflict            409 conflict
     ├── PayloadTooLarge     413 payload_too_large
-    └── ValidationFailed    422 validation_failed
+    ├── ValidationFailed    422 validation_failed
+    └── RateLimited         429 rate_limited (with Retry-After)
 """
 
 from __future__ import annotations
@@ -17,10 +19,27 @@ class ServiceError(Exception):
     code = "error"
     status_code = 400
 
-    def __init__(self, message: str, detail: Any = None):
+    def __init__(self, message: str, detail: Any = None, headers: dict[str, str] | None = None):
         super().__init__(message)
         self.message = message
         self.detail = detail
+        self.headers = headers
+
+
+class Unauthorized(ServiceError):
+    code = "unauthorized"
+    status_code = 401
+
+    def __init__(self, message: str = "a valid API key is required (Authorization: Bearer <key>)"):
+        super().__init__(message, headers={"WWW-Authenticate": "Bearer"})
+
+
+class RateLimited(ServiceError):
+    code = "rate_limited"
+    status_code = 429
+
+    def __init__(self, message: str, retry_after: int):
+        super().__init__(message, detail={"retry_after": retry_after}, headers={"Retry-After": str(retry_after)})
 
 
 class NotFound(ServiceError):

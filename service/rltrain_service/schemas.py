@@ -44,6 +44,9 @@ class JobCreate(StrictModel):
     name: str | None = Field(None, max_length=200)
     tags: list[str] = Field(default_factory=list, max_length=20)
     priority: int = Field(0, ge=-1000, le=1000, description="Higher runs first; ties in submission order.")
+    time_limit_seconds: float | None = Field(
+        None, gt=0, le=30 * 86400, description="Fail the job (code timeout) after this much training time."
+    )
 
 
 class ErrorInfo(BaseModel):
@@ -68,7 +71,7 @@ class Result(BaseModel):
 
 class JobPublic(BaseModel):
     id: str
-    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    status: Literal["queued", "running", "paused", "succeeded", "failed", "cancelled"]
     agent: str
     env: str
     env_kwargs: dict[str, Any]
@@ -87,6 +90,9 @@ class JobPublic(BaseModel):
     finished_at: datetime | None
     attempts: int
     cancel_requested: bool
+    pause_requested: bool
+    time_limit_seconds: float | None
+    running_seconds: float
     progress: Progress
     result: Result
     error: ErrorInfo | None

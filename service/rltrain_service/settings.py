@@ -35,9 +35,22 @@ class Settings(BaseSettings):
     max_total_episodes: int = Field(1_000_000, ge=1)
     max_predict_observations: int = Field(1024, ge=1)
 
+    auth: bool = Field(True, description="Require API keys (RLTRAIN_AUTH=false or --no-auth: loopback only).")
+    api_key: str | None = Field(None, description="An operator key, always valid (user 'operator').")
+    max_active_jobs_per_user: int = Field(100, ge=1, description="Queued, running and paused jobs per user.")
+    max_submissions_per_minute: int = Field(120, ge=1, description="POST /jobs per user per minute (then 429).")
+    max_eval_episodes: int = Field(100, ge=1, description="Episodes per evaluation.")
+    max_replay_buffer_bytes: int = Field(4 * 1024**3, ge=1024, description="Estimated replay buffer memory.")
+    max_network_parameters: int = Field(20_000_000, ge=1000, description="Estimated parameters per job.")
+
     plugins: list[str] = Field(
         default_factory=list, description="Modules imported at start-up that may register agents."
     )
+
+    @property
+    def key_file(self) -> Path:
+        """Where `serve` keeps the key it created on first start (mode 0600); CLI and SDK look here."""
+        return self.data_dir / "api_key"
 
     def resolved_database_url(self) -> str:
         if self.database_url:

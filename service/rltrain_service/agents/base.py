@@ -102,6 +102,21 @@ class Agent(ABC):
         """Raise ``ValueError`` naming a field when values conflict with the environment. Default: none."""
         return None
 
+    @classmethod
+    def estimate_resources(cls, hp: Hyperparameters, observation_space: gym.Space,
+                           action_space: gym.Space) -> tuple[int, int]:
+        """(bytes of buffers, network parameters) a job would need, checked against limits before it is
+        accepted. The default counts the MLPs ``hidden_sizes`` describes (actor and critic, or Q and target)."""
+        from rltrain_service.agents.common import flat_obs_dim
+
+        hidden = list(getattr(hp, "hidden_sizes", []) or [])
+        if not hidden:
+            return 0, 0
+        n_out = int(np.prod(action_space.shape)) if action_space.shape else int(getattr(action_space, "n", 1))
+        widths = [flat_obs_dim(observation_space), *hidden, n_out]
+        per_net = sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))
+        return 0, 2 * per_net
+
     @abstractmethod
     def learn(self, ctx: TrainingContext) -> None:
         """Train until ``ctx.done``."""

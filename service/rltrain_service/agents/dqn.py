@@ -69,12 +69,24 @@ class DQN(Agent):
     Hyperparameters = DQNHyperparameters
     observation_spaces = ("Box", "Discrete")
     action_spaces = ("Discrete",)
+    env_defaults = {
+        # The RL Zoo's CartPole settings with a 128x128 network and half the gradient steps: every seed
+        # of the sweep solved within 100k steps, in about 60% of the time (see docs/benchmarks.md).
+        "CartPole-v1": {"hidden_sizes": [128, 128], "gradient_steps": 64},
+    }
     hp: DQNHyperparameters
 
     @classmethod
     def check_hyperparameters(cls, hp: DQNHyperparameters, observation_space) -> None:
         if any(h < 1 or h > 4096 for h in hp.hidden_sizes):
             raise ValueError("hidden_sizes: every width must be between 1 and 4096")
+
+    @classmethod
+    def estimate_resources(cls, hp, observation_space, action_space) -> tuple[int, int]:
+        _, parameters = super().estimate_resources(hp, observation_space, action_space)
+        obs_dim = flat_obs_dim(observation_space)
+        per_transition = 2 * obs_dim * 4 + 8 + 4 + 4  # obs and next obs (float32), action, reward, terminated
+        return hp.buffer_size * per_transition, parameters
 
     def __init__(self, observation_space, action_space, hyperparameters, seed):
         super().__init__(observation_space, action_space, hyperparameters, seed)

@@ -5,10 +5,12 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, Depends, FastAPI
 
 from rltrain_service import __version__
+from rltrain_service.api.deps import get_principal
 from rltrain_service.api.errors import BodySizeLimit, install_error_handlers
+from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, jobs
 from rltrain_service.db.engine import Database
 from rltrain_service.schemas import Health
@@ -32,12 +34,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan,
                   description="Submit reinforcement-learning training jobs, follow them live, fetch the policy.")
     app.state.settings = settings
+    app.state.submission_limiter = SubmissionLimiter(settings.max_submissions_per_minute)
     install_error_handlers(app)
 
-    api = APIRouter(prefix=API_PREFIX)
-    for module in (jobs, checkpoints, catalog, events):
+    # Every HTTP route needs a key (when auth is on). FastAPI's router dependencies do not reach
+    # WebSocket routes, so the events socket checks the key itself, before it sends anything.
+    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(get_principal)])
+    for module in (jobs, checkpoints, catalog):
         api.include_router(module.router)
     app.include_router(api)
+    app.include_router(events.router, prefix=API_PREFIX)
 
     @app.get("/healthz", response_model=Health, tags=["health"])
     def healthz() -> dict:

@@ -25,7 +25,7 @@ def error_response(status: int, code: str, message: str, detail: Any = None,
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
-        return error_response(exc.status_code, exc.code, exc.message, exc.detail)
+        return error_response(exc.status_code, exc.code, exc.message, exc.detail, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

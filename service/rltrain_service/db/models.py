@@ -102,7 +102,18 @@ class Job(Base):
 
     last_seq: Mapped[int] = mapped_column(BigInteger, default=0)
 
-    __table_args__ = (Index("ix_jobs_queue", "status", "priority", "pk"),)
+    owner: Mapped[str] = mapped_column(String(100), default="local")
+    pause_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    time_limit_seconds: Mapped[float | None] = mapped_column(Float)
+    running_seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200))
+    request_fingerprint: Mapped[str | None] = mapped_column(String(64))
+
+    __table_args__ = (
+        Index("ix_jobs_queue", "status", "priority", "pk"),
+        Index("ix_jobs_owner", "owner", "pk"),
+        Index("uq_jobs_owner_idempotency_key", "owner", "idempotency_key", unique=True),
+    )
 
 
 class Event(Base):
@@ -140,3 +151,19 @@ class Checkpoint(Base):
     size_bytes: Mapped[int] = mapped_column(BigInteger)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime)
     payload: Mapped[bytes] = deferred(mapped_column(LargeBinary))
+
+
+class ApiKey(Base):
+    """An API key, stored as the sha256 of its secret; ``prefix`` is what listings show of it."""
+
+    __tablename__ = "api_keys"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    id: Mapped[str] = mapped_column(String(40), unique=True)
+    user: Mapped[str] = mapped_column(String(100))
+    name: Mapped[str | None] = mapped_column(String(200))
+    prefix: Mapped[str] = mapped_column(String(16))
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    last_used_at: Mapped[datetime | None] = mapped_column(UTCDateTime)

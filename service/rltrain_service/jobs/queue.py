@@ -113,14 +113,23 @@ def load_claimed_job(db: Database, claim: Claim) -> Job:
     return job
 
 
-def heartbeat(db: Database, claim: Claim, lease_seconds: float) -> bool:
-    """Extend the lease; return whether a cancel was requested."""
+@dataclass(frozen=True)
+class HeartbeatReply:
+    cancel_requested: bool
+    pause_requested: bool
+    time_limit_seconds: float | None
+
+
+def heartbeat(db: Database, claim: Claim, lease_seconds: float, running_seconds: float | None = None) -> HeartbeatReply:
+    """Extend the lease (and record the job's training time so far); say what the job's owner asked for."""
     with db.write() as session:
         job = _held_job(session, claim)
         now = utcnow()
         job.heartbeat_at = now
         job.lease_expires_at = now + timedelta(seconds=lease_seconds)
-        return job.cancel_requested
+        if running_seconds is not None:
+            job.running_seconds = running_seconds
+        return HeartbeatReply(job.cancel_requested, job.pause_requested, job.time_limit_seconds)
 
 
 def record_progress(db: Database, claim: Claim, events: list[NewEvent], timesteps: int, episodes: int,
@@ -178,6 +187,8 @@ def finish_job(db: Database, claim: Claim, status: JobStatus, *, error_code: str
         job.lease_token = None
         job.lease_expires_at = None
         job.worker_id = None
+        if status == JobStatus.PAUSED:
+            job.pause_requested = False
         if status.is_terminal():
             job.finished_at = utcnow()
             job.error_code = error_code

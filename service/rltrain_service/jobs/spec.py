@@ -77,6 +77,18 @@ def resolve_job(spec: JobCreate, settings: Settings) -> ResolvedJob:
         raise ValidationFailed.at(["agent"], f"{reason} ({spec.env} has {type(observation_space).__name__} "
                                              f"observations and {type(action_space).__name__} actions)")
     hyperparameters = resolve_hyperparameters(cls, spec.env, spec.hyperparameters, observation_space)
+    memory, parameters = cls.estimate_resources(cls.Hyperparameters.model_validate(hyperparameters),
+                                                observation_space, action_space)
+    if memory > settings.max_replay_buffer_bytes:
+        raise ValidationFailed.at(["hyperparameters", "buffer_size"],
+                                  f"the replay buffer would need about {memory / 2**20:,.0f} MiB; the limit is "
+                                  f"{settings.max_replay_buffer_bytes / 2**20:,.0f} MiB")
+    if parameters > settings.max_network_parameters:
+        raise ValidationFailed.at(["hyperparameters", "hidden_sizes"],
+                                  f"the networks would have about {parameters:,} parameters; the limit is "
+                                  f"{settings.max_network_parameters:,}")
+    if spec.eval.episodes > settings.max_eval_episodes:
+        raise ValidationFailed.at(["eval", "episodes"], f"at most {settings.max_eval_episodes}")
 
     if spec.total_timesteps is None and spec.total_episodes is None:
         raise ValidationFailed.at(["total_timesteps"], "give total_timesteps or total_episodes (or both)")

@@ -7,14 +7,15 @@ import binascii
 import hashlib
 import secrets
 
-from sqlalchemy import select
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint, Job, utcnow
-from rltrain_service.errors import Conflict, NotFound, ValidationFailed
+from rltrain_service.errors import Conflict, NotFound, RateLimited, ValidationFailed
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.spec import ResolvedJob
-from rltrain_service.jobs.status import JobStatus
+from rltrain_service.jobs.status import JobStatus, check_transition
 from rltrain_service.jobs.views import status_event_data
 from rltrain_service.schemas import JobCreate
 
@@ -23,8 +24,40 @@ def new_id(prefix: str) -> str:
     return f"{prefix}_{secrets.token_hex(8)}"
 
 
-def create_job(db: Database, spec: JobCreate, resolved: ResolvedJob) -> Job:
-    """Store a validated job as queued, with its first status event."""
+def fingerprint(spec: JobCreate) -> str:
+    """What identifies a request for idempotency: its validated body, defaults included."""
+    return hashlib.sha256(spec.model_dump_json().encode()).hexdigest()
+
+
+def _same_request(job: Job, spec: JobCreate) -> Job:
+    if job.request_fingerprint != fingerprint(spec):
+        raise Conflict("this Idempotency-Key was already used with a different request",
+                       detail={"job_id": job.id})
+    return job
+
+
+def find_idempotent(db: Database, owner: str, key: str, spec: JobCreate) -> Job | None:
+    """The job an earlier request with this Idempotency-Key created, or None."""
+    with db.read() as session:
+        job = session.scalar(select(Job).where(Job.owner == owner, Job.idempotency_key == key))
+    return None if job is None else _same_request(job, spec)
+
+
+def active_jobs(db: Database, owner: str) -> int:
+    with db.read() as session:
+        return session.scalar(select(func.count()).select_from(Job).where(
+            Job.owner == owner, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED])))
+
+
+def create_job(db: Database, spec: JobCreate, resolved: ResolvedJob, *, owner: str = "local",
+               idempotency_key: str | None = None, max_active: int | None = None) -> tuple[Job, bool]:
+    """Store a validated job as queued, with its first status event; returns (job, created).
+
+    Two concurrent requests with one Idempotency-Key meet at the unique index: the loser gets the
+    winner's job.
+    """
+    if max_active is not None and active_jobs(db, owner) >= max_active:
+        raise RateLimited(f"user '{owner}' already has {max_active} queued, running or paused jobs", 30)
     job = Job(
         id=new_id("job"),
         status=JobStatus.QUEUED,
@@ -51,20 +84,52 @@ def create_job(db: Database, spec: JobCreate, resolved: ResolvedJob) -> Job:
         progress_episodes=0,
         solved=False,
         last_seq=0,
+        owner=owner,
+        pause_requested=False,
+        time_limit_seconds=spec.time_limit_seconds,
+        running_seconds=0.0,
+        idempotency_key=idempotency_key,
+        request_fingerprint=fingerprint(spec) if idempotency_key else None,
     )
-    with db.write() as session:
-        session.add(job)
-        session.flush()
-        append_events(session, job.id, [NewEvent("status", status_event_data(job))])
-    return job
+    try:
+        with db.write() as session:
+            session.add(job)
+            session.flush()
+            append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+    except IntegrityError:
+        if idempotency_key is None:
+            raise
+        existing = find_idempotent(db, owner, idempotency_key, spec)
+        if existing is None:
+            raise
+        return existing, False
+    return job, True
 
 
-def get_job(db: Database, job_id: str) -> Job:
+def get_job(db: Database, job_id: str, owner: str | None = None) -> Job:
+    """The job, if it exists and (when ``owner`` is given) belongs to ``owner``; else NotFound."""
     with db.read() as session:
         job = session.scalar(select(Job).where(Job.id == job_id))
-    if job is None:
+    if job is None or (owner is not None and job.owner != owner):
         raise NotFound(f"job '{job_id}' not found")
     return job
+
+
+def _owned_for_update(session, job_id: str, owner: str | None) -> Job:
+    job = session.scalars(select(Job).where(Job.id == job_id).with_for_update()).first()
+    if job is None or (owner is not None and job.owner != owner):
+        raise NotFound(f"job '{job_id}' not found")
+    return job
+
+
+def _move(session, job: Job, status: JobStatus) -> None:
+    check_transition(job.status, status)
+    job.status = status
+    if status.is_terminal():
+        job.finished_at = utcnow()
+        job.lease_token = None
+    session.flush()
+    append_events(session, job.id, [NewEvent("status", status_event_data(job))])
 
 
 def _encode_cursor(pk: int) -> str:
@@ -82,10 +147,10 @@ def _decode_cursor(cursor: str) -> int:
         raise ValidationFailed.at(["cursor"], "not a cursor this server issued") from None
 
 
-def list_jobs(db: Database, *, status: str | None, agent: str | None, env: str | None,
+def list_jobs(db: Database, *, owner: str, status: str | None, agent: str | None, env: str | None,
               limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
-    """Newest first; ``next_cursor`` continues after the last job returned."""
-    query = select(Job)
+    """The owner's jobs, newest first; ``next_cursor`` continues after the last job returned."""
+    query = select(Job).where(Job.owner == owner)
     if status:
         query = query.where(Job.status == status)
     if agent:
@@ -100,34 +165,56 @@ def list_jobs(db: Database, *, status: str | None, agent: str | None, env: str |
     return jobs[:limit], next_cursor
 
 
-def request_cancel(db: Database, job_id: str) -> Job:
-    """Cancel a queued job at once; ask a running job's worker to stop (it polls within a second)."""
+def request_cancel(db: Database, job_id: str, owner: str | None = None) -> Job:
+    """Cancel a queued or paused job at once; ask a running job's worker to stop (within about a second)."""
     with db.write() as session:
-        job = session.scalar(select(Job).where(Job.id == job_id))
-        if job is None:
-            raise NotFound(f"job '{job_id}' not found")
+        job = _owned_for_update(session, job_id, owner)
         if JobStatus(job.status).is_terminal():
             raise Conflict(f"job '{job_id}' already {job.status}", detail={"status": job.status})
-        if job.status == JobStatus.QUEUED:
-            job.status = JobStatus.CANCELLED
-            job.finished_at = utcnow()
-            job.lease_token = None
-            session.flush()
-            append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+        if job.status in (JobStatus.QUEUED, JobStatus.PAUSED):
+            _move(session, job, JobStatus.CANCELLED)
         else:
             job.cancel_requested = True
     return job
 
 
-def list_checkpoints(db: Database, job_id: str) -> list[Checkpoint]:
-    get_job(db, job_id)
+def request_pause(db: Database, job_id: str, owner: str | None = None) -> Job:
+    """Pause a queued job at once; ask a running job's worker to checkpoint and stop."""
+    with db.write() as session:
+        job = _owned_for_update(session, job_id, owner)
+        if job.status == JobStatus.QUEUED:
+            _move(session, job, JobStatus.PAUSED)
+        elif job.status == JobStatus.RUNNING:
+            job.pause_requested = True
+        elif job.status != JobStatus.PAUSED:
+            raise Conflict(f"job '{job_id}' is {job.status} and cannot be paused", detail={"status": job.status})
+    return job
+
+
+def resume(db: Database, job_id: str, owner: str | None = None) -> Job:
+    """Queue a paused job again; the next worker continues it from its latest checkpoint."""
+    with db.write() as session:
+        job = _owned_for_update(session, job_id, owner)
+        if job.status == JobStatus.RUNNING and job.pause_requested:
+            job.pause_requested = False  # the pause has not landed yet: call it off
+            return job
+        if job.status != JobStatus.PAUSED:
+            raise Conflict(f"job '{job_id}' is {job.status}, not paused", detail={"status": job.status})
+        job.pause_requested = False
+        _move(session, job, JobStatus.QUEUED)
+    return job
+
+
+def list_checkpoints(db: Database, job_id: str, owner: str | None = None) -> list[Checkpoint]:
+    get_job(db, job_id, owner)
     with db.read() as session:
         return list(session.scalars(select(Checkpoint).where(Checkpoint.job_id == job_id).order_by(Checkpoint.pk)))
 
 
-def get_checkpoint(db: Database, job_id: str, ref: str, with_payload: bool = True) -> Checkpoint:
+def get_checkpoint(db: Database, job_id: str, ref: str, owner: str | None = None,
+                   with_payload: bool = True) -> Checkpoint:
     """A checkpoint by id, or ``best`` (highest eval return) or ``latest`` (most recent)."""
-    get_job(db, job_id)
+    get_job(db, job_id, owner)
     query = select(Checkpoint).where(Checkpoint.job_id == job_id)
     if ref == "latest":
         query = query.order_by(Checkpoint.timestep.desc(), Checkpoint.pk.desc())

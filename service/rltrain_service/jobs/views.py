@@ -60,6 +60,9 @@ def job_public(job: Job) -> dict[str, Any]:
         "finished_at": job.finished_at,
         "attempts": job.attempts,
         "cancel_requested": job.cancel_requested,
+        "pause_requested": job.pause_requested,
+        "time_limit_seconds": job.time_limit_seconds,
+        "running_seconds": job.running_seconds,
         "progress": job_progress(job),
         "result": {
             "last_eval_return": job.last_eval_return,

@@ -27,7 +27,7 @@ class JobHooks:
         self.flush_interval = flush_interval
         self.keep_last = keep_last
         self.stop = stop
-        self.stop_reason: str | None = None  # cancel | shutdown | lease_lost
+        self.stop_reason: str | None = None  # cancel | pause | timeout | shutdown | lease_lost
         self.pending: list[NewEvent] = []
         self.timesteps = 0
         self.episodes = 0
@@ -66,7 +66,7 @@ class JobHooks:
         self.stop.set()
 
     def checkpoint_before_stop(self) -> bool:
-        return self.stop_reason == "shutdown"
+        return self.stop_reason in ("shutdown", "pause")
 
     def flush(self) -> None:
         now = time.monotonic()

@@ -11,6 +11,7 @@ import logging
 import os
 import socket
 import threading
+import time
 import traceback
 
 from rltrain_service.agents.trainer import run_training
@@ -38,19 +39,29 @@ class Heartbeat(threading.Thread):
     """Renews the lease and turns a cancel request or a lost lease into the stop flag."""
 
     def __init__(self, db: Database, claim: Claim, settings: Settings, hooks: JobHooks,
-                 shutdown: threading.Event):
+                 shutdown: threading.Event, running_seconds: float):
         super().__init__(daemon=True, name=f"heartbeat-{claim.job_id}")
         self.db, self.claim, self.settings, self.hooks = db, claim, settings, hooks
         self.shutdown = shutdown
         self.finished = threading.Event()
+        self.base_seconds = running_seconds  # training time of earlier attempts
+        self.started = time.monotonic()
+
+    def running_seconds(self) -> float:
+        return self.base_seconds + time.monotonic() - self.started
 
     def run(self) -> None:
         while not self.finished.wait(self.settings.heartbeat_interval):
             if self.shutdown.is_set():
                 self.hooks.request_stop("shutdown")
             try:
-                if heartbeat(self.db, self.claim, self.settings.lease_seconds):
+                reply = heartbeat(self.db, self.claim, self.settings.lease_seconds, self.running_seconds())
+                if reply.cancel_requested:
                     self.hooks.request_stop("cancel")
+                elif reply.pause_requested:
+                    self.hooks.request_stop("pause")
+                if reply.time_limit_seconds is not None and self.running_seconds() > reply.time_limit_seconds:
+                    self.hooks.request_stop("timeout")
             except LeaseLost:
                 self.hooks.request_stop("lease_lost")
                 return
@@ -99,7 +110,7 @@ class Worker:
             hooks.timesteps, hooks.episodes = metadata["context"]["timesteps"], metadata["context"]["episodes"]
             add_log(self.db, job.id, "info", f"attempt {claim.attempt} resumes from checkpoint {checkpoint_id} "
                                              f"at timestep {hooks.timesteps}")
-        beat = Heartbeat(self.db, claim, self.settings, hooks, self.shutdown)
+        beat = Heartbeat(self.db, claim, self.settings, hooks, self.shutdown, job.running_seconds)
         beat.start()
         try:
             result = run_training(training_config(job), hooks, resume[1:] if resume else None)
@@ -125,6 +136,11 @@ class Worker:
             finish_job(self.db, claim, JobStatus.SUCCEEDED)
         elif hooks.stop_reason == "cancel":
             finish_job(self.db, claim, JobStatus.CANCELLED)
+        elif hooks.stop_reason == "pause":
+            finish_job(self.db, claim, JobStatus.PAUSED)
+        elif hooks.stop_reason == "timeout":
+            finish_job(self.db, claim, JobStatus.FAILED, error_code="timeout",
+                       error_message=f"training ran past its time limit of {job.time_limit_seconds} s")
         else:
             # Shutting down: the trainer saved a checkpoint; the job goes back to the queue at once and the
             # next worker resumes from it.

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Query, Response
 from gymnasium import spaces
 
 from rltrain._policy import Policy
-from rltrain_service.api.deps import DatabaseDep, SettingsDep
+from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.envs.gridworld import ACTION_NAMES
 from rltrain_service.errors import Conflict, ValidationFailed
@@ -26,15 +26,15 @@ def _policy(checkpoint_id: str, sha256: str, payload: bytes) -> Policy:
     return Policy.from_bytes(payload)
 
 
-def load_policy(db, job_id: str, ref: str) -> tuple[str, Policy]:
-    checkpoint = store.get_checkpoint(db, job_id, ref)
+def load_policy(db, job_id: str, ref: str, owner: str) -> tuple[str, Policy]:
+    checkpoint = store.get_checkpoint(db, job_id, ref, owner)
     payload = store.verify_payload(checkpoint)
     return checkpoint.id, _policy(checkpoint.id, checkpoint.sha256, payload)
 
 
 @router.get("/checkpoints", response_model=CheckpointsPublic)
-def list_checkpoints(job_id: str, db: DatabaseDep) -> dict:
-    return {"data": [checkpoint_public(c) for c in store.list_checkpoints(db, job_id)]}
+def list_checkpoints(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+    return {"data": [checkpoint_public(c) for c in store.list_checkpoints(db, job_id, principal.user)]}
 
 
 @router.get(
@@ -42,9 +42,9 @@ def list_checkpoints(job_id: str, db: DatabaseDep) -> dict:
     response_class=Response,
     responses={200: {"content": {"application/octet-stream": {}}, "description": "The checkpoint file."}},
 )
-def download_checkpoint(job_id: str, checkpoint_id: str, db: DatabaseDep) -> Response:
+def download_checkpoint(job_id: str, checkpoint_id: str, db: DatabaseDep, principal: PrincipalDep) -> Response:
     """The checkpoint file (safetensors with JSON metadata); ``checkpoint_id`` may be ``best`` or ``latest``."""
-    checkpoint = store.get_checkpoint(db, job_id, checkpoint_id)
+    checkpoint = store.get_checkpoint(db, job_id, checkpoint_id, principal.user)
     payload = store.verify_payload(checkpoint)
     headers = {
         "Content-Disposition": f'attachment; filename="{job_id}-{checkpoint.id}.safetensors"',
@@ -74,22 +74,24 @@ def _check_observation(space: spaces.Space, obs: Any, index: int) -> Any:
 
 
 @router.post("/predict", response_model=PredictResponse)
-def predict(job_id: str, body: PredictRequest, db: DatabaseDep, settings: SettingsDep) -> dict:
+def predict(job_id: str, body: PredictRequest, db: DatabaseDep, settings: SettingsDep,
+            principal: PrincipalDep) -> dict:
     """Greedy actions of a checkpoint's policy for a batch of observations."""
     if len(body.observations) > settings.max_predict_observations:
         raise ValidationFailed.at(["observations"], f"at most {settings.max_predict_observations} per request")
-    job = store.get_job(db, job_id)
+    job = store.get_job(db, job_id, principal.user)
     observation_space, _ = env_spaces(job.env, job.env_kwargs)
     observations = [_check_observation(observation_space, o, i) for i, o in enumerate(body.observations)]
-    checkpoint_id, policy = load_policy(db, job_id, body.checkpoint)
+    checkpoint_id, policy = load_policy(db, job_id, body.checkpoint, principal.user)
     return {"actions": policy.act_batch(observations), "checkpoint_id": checkpoint_id}
 
 
 @router.get("/policy", response_model=PolicyTable)
-def tabular_policy(job_id: str, db: DatabaseDep, checkpoint: str = "best") -> dict:
+def tabular_policy(job_id: str, db: DatabaseDep, principal: PrincipalDep,
+                   checkpoint: Annotated[str, Query(max_length=40)] = "best") -> dict:
     """A tabular agent's Q-table and greedy action per state; GridWorld also as a grid of action names."""
-    job = store.get_job(db, job_id)
-    checkpoint_id, policy = load_policy(db, job_id, checkpoint)
+    job = store.get_job(db, job_id, principal.user)
+    checkpoint_id, policy = load_policy(db, job_id, checkpoint, principal.user)
     if policy.spec.get("type") != "q_table":
         raise Conflict(f"agent '{job.agent}' is not tabular; use POST /jobs/{job_id}/predict instead")
     table = np.asarray(policy.table)

@@ -13,8 +13,9 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from pydantic_core import to_jsonable_python
 
+from rltrain_service.auth import authenticate, bearer_token
 from rltrain_service.db.engine import Database
-from rltrain_service.errors import NotFound
+from rltrain_service.errors import NotFound, Unauthorized
 from rltrain_service.jobs.events import event_public, events_after
 from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import get_job
@@ -22,25 +23,45 @@ from rltrain_service.jobs.store import get_job
 router = APIRouter(tags=["events"])
 
 PAGE = 500
+CLOSE_UNAUTHORIZED = 4401
 CLOSE_NOT_FOUND = 4404
+BEARER_SUBPROTOCOL = "rltrain.bearer"
 
 
 def _is_terminal_status(event: dict) -> bool:
     return event["type"] == "status" and JobStatus(event["data"]["status"]).is_terminal()
 
 
+def _presented_key(websocket: WebSocket) -> tuple[str | None, str | None]:
+    """The key from ``Authorization: Bearer``, or, for browsers (which cannot set headers on a
+    WebSocket), from the subprotocols ``rltrain.bearer, <key>``; and the subprotocol to accept."""
+    key = bearer_token(websocket.headers.get("authorization"))
+    offered = list(websocket.scope.get("subprotocols") or [])
+    if len(offered) >= 2 and offered[0] == BEARER_SUBPROTOCOL:
+        return key or offered[1], BEARER_SUBPROTOCOL
+    return key, None
+
+
 @router.websocket("/jobs/{job_id}/events")
 async def job_events(websocket: WebSocket, job_id: str, after: int = 0) -> None:
     db: Database = websocket.app.state.db
-    interval: float = websocket.app.state.settings.events_poll_interval
+    settings = websocket.app.state.settings
+    interval: float = settings.events_poll_interval
+    key, subprotocol = _presented_key(websocket)
+    # Accept before refusing, so the client reads a close code rather than a bare handshake failure;
+    # nothing is sent before the key and the job have been checked.
     try:
-        await run_in_threadpool(get_job, db, job_id)
+        principal = await run_in_threadpool(authenticate, db, settings, key)
+        await run_in_threadpool(get_job, db, job_id, principal.user)
+    except Unauthorized as exc:
+        await websocket.accept(subprotocol=subprotocol)
+        await websocket.close(code=CLOSE_UNAUTHORIZED, reason=exc.message[:120])
+        return
     except NotFound:
-        # Accept first so the client sees a close code, not a bare handshake failure.
-        await websocket.accept()
+        await websocket.accept(subprotocol=subprotocol)
         await websocket.close(code=CLOSE_NOT_FOUND, reason="job not found")
         return
-    await websocket.accept()
+    await websocket.accept(subprotocol=subprotocol)
     closed = asyncio.Event()
 
     async def watch_for_disconnect() -> None:

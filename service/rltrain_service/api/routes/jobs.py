@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 
-from rltrain_service.api.deps import DatabaseDep, SettingsDep
+from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.db.models import Event
-from rltrain_service.errors import ValidationFailed
 from rltrain_service.jobs import store
 from rltrain_service.jobs.events import events_after, metric_public
 from rltrain_service.jobs.spec import resolve_job
@@ -17,20 +16,37 @@ from rltrain_service.schemas import JobCreate, JobPublic, JobsPublic, MetricsPub
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
-StatusFilter = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+StatusFilter = Literal["queued", "running", "paused", "succeeded", "failed", "cancelled"]
 
 
 @router.post("", status_code=201, response_model=JobPublic)
-def create_job(spec: JobCreate, db: DatabaseDep, settings: SettingsDep, response: Response) -> dict:
-    """Validate and queue a training job."""
-    job = store.create_job(db, spec, resolve_job(spec, settings))
+def create_job(
+    spec: JobCreate, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep, request: Request,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> dict:
+    """Validate and queue a training job. With an ``Idempotency-Key`` header, a retried request returns
+    the job the first one created instead of creating another."""
+    if idempotency_key is not None:
+        existing = store.find_idempotent(db, principal.user, idempotency_key, spec)
+        if existing is not None:
+            response.headers["Location"] = f"/api/v1/jobs/{existing.id}"
+            response.headers["Idempotent-Replayed"] = "true"
+            return job_public(existing)
+    request.app.state.submission_limiter.check(principal.user)
+    resolved = resolve_job(spec, settings)
+    job, created = store.create_job(db, spec, resolved, owner=principal.user, idempotency_key=idempotency_key,
+                                    max_active=settings.max_active_jobs_per_user)
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
+    if not created:
+        response.headers["Idempotent-Replayed"] = "true"
     return job_public(job)
 
 
 @router.get("", response_model=JobsPublic)
 def list_jobs(
     db: DatabaseDep,
+    principal: PrincipalDep,
     status: StatusFilter | None = None,
     agent: Annotated[str | None, Query(max_length=64)] = None,
     env: Annotated[str | None, Query(max_length=64)] = None,
@@ -38,35 +54,47 @@ def list_jobs(
     cursor: Annotated[str | None, Query(max_length=200)] = None,
 ) -> dict:
     """Jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
-    jobs, next_cursor = store.list_jobs(db, status=status, agent=agent, env=env, limit=limit, cursor=cursor)
+    jobs, next_cursor = store.list_jobs(db, owner=principal.user, status=status, agent=agent, env=env, limit=limit,
+                                        cursor=cursor)
     return {"data": [job_public(j) for j in jobs], "next_cursor": next_cursor}
 
 
 @router.get("/{job_id}", response_model=JobPublic)
-def get_job(job_id: str, db: DatabaseDep) -> dict:
-    return job_public(store.get_job(db, job_id))
+def get_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+    return job_public(store.get_job(db, job_id, principal.user))
 
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic)
-def cancel_job(job_id: str, db: DatabaseDep) -> dict:
-    """Cancel a job: a queued one at once, a running one within about a second. A finished one: 409."""
-    return job_public(store.request_cancel(db, job_id))
+def cancel_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+    """Cancel a job: a queued or paused one at once, a running one within about a second. A finished one: 409."""
+    return job_public(store.request_cancel(db, job_id, principal.user))
+
+
+@router.post("/{job_id}/pause", status_code=202, response_model=JobPublic)
+def pause_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+    """Pause a job: a queued one at once; a running one checkpoints and stops within about a second."""
+    return job_public(store.request_pause(db, job_id, principal.user))
+
+
+@router.post("/{job_id}/resume", status_code=202, response_model=JobPublic)
+def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+    """Put a paused job back in the queue; it continues from its checkpoint."""
+    return job_public(store.resume(db, job_id, principal.user))
 
 
 @router.get("/{job_id}/metrics", response_model=MetricsPublic)
 def get_metrics(
     job_id: str,
     db: DatabaseDep,
-    after: Annotated[int, Query(ge=0)] = 0,
+    principal: PrincipalDep,
+    after: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=5000)] = 1000,
     kind: Literal["episode", "train", "eval"] | None = None,
 ) -> dict:
     """Metrics with ``seq`` greater than ``after``; continue from ``next_after`` until it is null."""
-    store.get_job(db, job_id)
+    store.get_job(db, job_id, principal.user)
     with db.read() as session:
         events: list[Event] = events_after(session, job_id, after, limit + 1, type_="metric", kind=kind)
-    if after >= 2**63:
-        raise ValidationFailed.at(["after"], "too large")
     page = events[:limit]
     next_after = page[-1].seq if len(events) > limit else None
     return {"data": [metric_public(e) for e in page], "next_after": next_after}

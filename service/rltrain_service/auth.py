@@ -1,0 +1,101 @@
+"""API keys: created and revoked with ``rltrain keys``, stored as sha256 hashes, checked per request.
+
+A key belongs to a user (a name); every job belongs to the user whose key created it, and no other
+user's key can see it. ``RLTRAIN_API_KEY`` set for ``serve`` is an operator key that is always valid,
+as user ``operator``. With auth off (loopback only) everyone is user ``local``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import secrets
+from dataclasses import dataclass
+
+from sqlalchemy import select
+
+from rltrain_service.db.engine import Database
+from rltrain_service.db.models import ApiKey, utcnow
+from rltrain_service.errors import NotFound, Unauthorized
+from rltrain_service.settings import Settings
+
+KEY_PREFIX = "rlt_"
+OPERATOR = "operator"
+LOCAL = "local"
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling: the user jobs are scoped to."""
+
+    user: str
+    key_id: str | None = None
+
+
+def hash_key(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def create_key(db: Database, user: str, name: str | None = None) -> tuple[ApiKey, str]:
+    """A new key for ``user``; the secret is returned once and only its hash is stored."""
+    if not user or len(user) > 100 or not user.replace("-", "").replace("_", "").replace(".", "").isalnum():
+        raise ValueError("user names are 1-100 letters, digits, '-', '_' or '.'")
+    secret = KEY_PREFIX + secrets.token_urlsafe(32)
+    row = ApiKey(id=f"key_{secrets.token_hex(6)}", user=user, name=name, prefix=secret[:10],
+                 key_hash=hash_key(secret), created_at=utcnow())
+    with db.write() as session:
+        session.add(row)
+    return row, secret
+
+
+def list_keys(db: Database) -> list[ApiKey]:
+    with db.read() as session:
+        return list(session.scalars(select(ApiKey).order_by(ApiKey.pk)))
+
+
+def revoke_key(db: Database, key_id: str) -> ApiKey:
+    with db.write() as session:
+        row = session.scalar(select(ApiKey).where(ApiKey.id == key_id))
+        if row is None:
+            raise NotFound(f"no API key '{key_id}'")
+        row.revoked_at = row.revoked_at or utcnow()
+        return row
+
+
+def authenticate(db: Database, settings: Settings, presented: str | None) -> Principal:
+    """The principal a presented key stands for; raises ``Unauthorized`` when auth is on and it is bad."""
+    if not settings.auth:
+        return Principal(LOCAL)
+    if not presented:
+        raise Unauthorized()
+    if settings.api_key and hmac.compare_digest(presented.encode(), settings.api_key.encode()):
+        return Principal(OPERATOR)
+    with db.read() as session:
+        row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(presented)))
+    if row is None or row.revoked_at is not None:
+        raise Unauthorized("invalid or revoked API key")
+    return Principal(row.user, row.id)
+
+
+def bearer_token(header: str | None) -> str | None:
+    if not header:
+        return None
+    scheme, _, token = header.partition(" ")
+    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+
+
+def ensure_first_key(db: Database, settings: Settings) -> str | None:
+    """On a first start with auth on and no key anywhere, create one for user ``default`` and save it
+    to ``settings.key_file`` (readable by the owner only). Returns the new secret, or None."""
+    if not settings.auth or settings.api_key:
+        return None
+    if any(k.revoked_at is None for k in list_keys(db)):
+        return None
+    _, secret = create_key(db, "default", "created on first start")
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(settings.key_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(secret + "\n")
+    os.chmod(settings.key_file, 0o600)
+    return secret
