@@ -6,12 +6,9 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -19,57 +16,16 @@ from websockets.sync.client import connect
 
 from rltrain import AsyncClient, Client, NotFound
 from rltrain_service.envs.gridworld import GridWorldEnv
+from tests.serving import AUTH, OPERATOR_KEY, start_server
 
-REPO = Path(__file__).resolve().parents[1]
-OPERATOR_KEY = "rlt_test-operator-key-for-e2e"
-AUTH = {"Authorization": f"Bearer {OPERATOR_KEY}"}
 pytestmark = pytest.mark.timeout(240)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    data_dir = tmp_path_factory.mktemp("serve")
-    port = free_port()
-    env = {
-        **os.environ,
-        "RLTRAIN_DATA_DIR": str(data_dir),
-        "RLTRAIN_PLUGINS": json.dumps(["tests.plugins.faulty_agent"]),
-        "RLTRAIN_HEARTBEAT_INTERVAL": "0.2",
-        "RLTRAIN_POLL_INTERVAL": "0.1",
-        "RLTRAIN_EVENTS_POLL_INTERVAL": "0.05",
-        "PYTHONPATH": str(REPO),
-        "RLTRAIN_API_KEY": OPERATOR_KEY,
-    }
-    env.pop("RLTRAIN_DATABASE_URL", None)
-    log = open(data_dir / "serve.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers", "2"],
-                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=data_dir)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            log.close()
-            raise RuntimeError(f"serve did not start:\n{(data_dir / 'serve.log').read_text()}")
-        time.sleep(0.2)
-    yield {"url": url, "port": port, "data_dir": data_dir, "proc": proc}
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    log.close()
+    running = start_server(tmp_path_factory.mktemp("serve"), workers=2)
+    yield {"url": running.url, "port": running.port, "data_dir": running.data_dir, "proc": running.proc}
+    running.stop()
 
 
 @pytest.fixture
@@ -113,7 +69,8 @@ def test_http_submit_and_websocket_replay_across_a_dropped_connection(server):
     metric = next(e for e in events if e["type"] == "metric")
     assert metric["data"]["seq"] == metric["seq"] and metric["data"]["kind"] in ("episode", "train", "eval")
 
-    with connect(ws_url(server, job_id, 0), additional_headers=AUTH) as ws:  # a full replay of the finished job is the same stream
+    # a full replay of the finished job is the same stream
+    with connect(ws_url(server, job_id, 0), additional_headers=AUTH) as ws:
         replay = [json.loads(m) for m in ws]
     assert [e["seq"] for e in replay] == seqs
 
@@ -216,7 +173,8 @@ def test_cli_submit_follow_status_list_cancel_download(server, tmp_path):
 def test_many_idle_subscribers_do_not_hold_a_job_back(server, client):
     job = client.submit(agent="q_learning", env="CartPole-v1", total_timesteps=60_000, seed=5,
                         eval={"every_timesteps": 20_000, "episodes": 2})
-    sockets = [connect(ws_url(server, job.id, 0), additional_headers=AUTH) for _ in range(10)]  # opened, never read while it trains
+    # opened, and never read while the job trains
+    sockets = [connect(ws_url(server, job.id, 0), additional_headers=AUTH) for _ in range(10)]
     try:
         done = client.wait(job.id, timeout=120)
         assert done.status == "succeeded"

@@ -27,6 +27,9 @@ def worker_process_main(settings_data: dict[str, Any], name: str) -> None:
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
     settings = Settings(**settings_data)
     torch.set_num_threads(settings.torch_threads)
+    # Building the first optimizer imports a large part of torch (about 2 s); pay that before the first
+    # claim rather than inside a job's lease.
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
     load_plugins(settings)
     shutdown = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -81,7 +81,12 @@ class Worker:
     def run(self) -> None:
         try:
             while not self.shutdown.is_set():
-                if not self.run_one():
+                try:
+                    busy = self.run_one()
+                except Exception:  # the database went away or stayed locked: wait and try again
+                    log.exception("worker %s: queue poll failed; retrying", self.worker_id)
+                    busy = False
+                if not busy:
                     self.shutdown.wait(self.settings.poll_interval)
         finally:
             self.db.dispose()
