@@ -202,3 +202,39 @@ def test_fifty_retrying_clients_through_a_restart_create_each_job_exactly_once(t
         assert sorted(stored) == sorted(returned)  # every 2xx job exists, and exactly once
     finally:
         server.stop()
+
+
+def test_sigterm_to_serve_exits_0_within_30_s_and_a_separate_worker_takes_over(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.serving import REPO
+
+    server = start_server(tmp_path, workers=1, **FAST_LEASES)
+    job_id = submit(server, total_timesteps=20_000, **DQN)
+    db = Database(server.database_url)
+    try:
+        wait_until(lambda: (r := job_row(db, job_id)).status == "running" and r.progress_timesteps > 1500)
+        started = time.monotonic()
+        server.proc.send_signal(signal.SIGTERM)
+        assert server.proc.wait(30) == 0 and time.monotonic() - started < 30
+        row = job_row(db, job_id)
+        assert row.status == "queued"  # handed back at once, not left to a lease expiry
+        assert any(e.type == "checkpoint" and e.data["kind"] == "periodic" for e in events(db, job_id))
+
+        # `rltrain worker`, started by hand against the same database, resumes it
+        env = {**os.environ, "RLTRAIN_DATABASE_URL": server.database_url, "PYTHONPATH": str(REPO),
+               "RLTRAIN_POLL_INTERVAL": "0.1", "RLTRAIN_HEARTBEAT_INTERVAL": "0.2"}
+        worker = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "worker", "--concurrency", "1"], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            done = wait_until(lambda: (r := job_row(db, job_id)).status == "succeeded" and r, timeout=120)
+            assert done.attempts == 2
+            assert any("resumes from checkpoint" in e.data.get("message", "") for e in events(db, job_id)
+                       if e.type == "log")
+        finally:
+            worker.send_signal(signal.SIGTERM)
+            assert worker.wait(30) == 0
+    finally:
+        db.dispose()
+        server.log.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import logging
 import signal
@@ -50,10 +51,31 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     print(f"rltrain: API on http://{settings.host}:{settings.port} (docs at /docs), "
           f"{settings.workers} worker(s), auth {'on' if settings.auth else 'OFF'}, "
           f"database {settings.resolved_database_url()}", flush=True)
+    server = _uvicorn_server(uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
+                                    log_level="warning"))
+
+    def request_exit(*_: object) -> None:
+        server.should_exit = True
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, request_exit)
     try:
-        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
+        server.run()
     finally:
-        pool.stop()
+        pool.stop()  # each worker checkpoints its job and hands it back to the queue
+
+
+def _uvicorn_server(config):
+    """uvicorn's server without its own signal handling: uvicorn re-raises SIGTERM after shutting down,
+    which would kill `serve` before it could stop its workers and exit 0."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        @contextlib.contextmanager
+        def capture_signals(self):
+            yield
+
+    return Server(config)
 
 
 def worker(concurrency: int = 1) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 from fastapi import APIRouter, Query, Response
 from gymnasium import spaces
 
+from rltrain._checkpoint import CheckpointFormatError
 from rltrain._policy import Policy
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.envs.catalog import env_spaces
@@ -29,7 +30,10 @@ def _policy(checkpoint_id: str, sha256: str, payload: bytes) -> Policy:
 def load_policy(db, job_id: str, ref: str, owner: str) -> tuple[str, Policy]:
     checkpoint = store.get_checkpoint(db, job_id, ref, owner)
     payload = store.verify_payload(checkpoint)
-    return checkpoint.id, _policy(checkpoint.id, checkpoint.sha256, payload)
+    try:
+        return checkpoint.id, _policy(checkpoint.id, checkpoint.sha256, payload)
+    except CheckpointFormatError as exc:
+        raise Conflict(f"checkpoint '{checkpoint.id}' cannot be read: {exc}") from None
 
 
 @router.get("/checkpoints", response_model=CheckpointsPublic)
