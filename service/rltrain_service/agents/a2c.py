@@ -9,60 +9,33 @@ Every ``n_steps`` steps of ``n_envs`` environments, one gradient step on
 
 from __future__ import annotations
 
-from typing import Any, Literal
-
-import numpy as np
 import torch
 from pydantic import Field
 
-from rltrain_service.agents.base import Agent, TrainingContext
-from rltrain_service.agents.common import Hyperparameters
-from rltrain_service.agents.onpolicy import ActorCritic, VectorCollector
+from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.onpolicy import ActorCriticAgent, ActorCriticHyperparameters, VectorCollector
 from rltrain_service.envs.catalog import make_vec_env
 
 
-class A2CHyperparameters(Hyperparameters):
-    n_envs: int = Field(8, ge=1, le=1024, description="Environments stepped side by side.")
+class A2CHyperparameters(ActorCriticHyperparameters):
     n_steps: int = Field(5, ge=1, le=100_000, description="Steps per environment between updates.")
     learning_rate: float = Field(7e-4, gt=0.0, le=1.0, description="RMSprop step size.")
     anneal_lr: bool = Field(False, description="Decay the learning rate linearly to 0 over the budget.")
-    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount factor.")
     gae_lambda: float = Field(1.0, ge=0.0, le=1.0, description="GAE lambda (1: plain n-step returns).")
     normalize_advantage: bool = Field(False, description="Normalise advantages per update.")
-    ent_coef: float = Field(0.0, ge=0.0, le=10.0, description="Entropy bonus weight.")
-    vf_coef: float = Field(0.5, ge=0.0, le=10.0, description="Value loss weight.")
-    max_grad_norm: float = Field(0.5, gt=0.0, le=1e6, description="Clip the gradient's global norm to this.")
-    hidden_sizes: list[int] = Field([64, 64], min_length=1, max_length=8, description="Hidden layer widths.")
-    activation: Literal["tanh", "relu"] = Field("tanh", description="Hidden activation.")
-    log_std_init: float = Field(0.0, ge=-20.0, le=5.0, description="Gaussian policies: initial log std.")
 
 
-class A2C(Agent):
+class A2C(ActorCriticAgent):
     """Synchronous advantage actor-critic with GAE, for Discrete or continuous actions."""
 
     name = "a2c"
     description = "Advantage actor-critic: synchronous n-step updates over vectorised environments, GAE."
     paper = "https://arxiv.org/abs/1602.01783"
     Hyperparameters = A2CHyperparameters
-    observation_spaces = ("Box", "Discrete")
-    action_spaces = ("Discrete", "Box")
     hp: A2CHyperparameters
 
-    @classmethod
-    def check_hyperparameters(cls, hp: A2CHyperparameters, observation_space) -> None:
-        if any(h < 1 or h > 4096 for h in hp.hidden_sizes):
-            raise ValueError("hidden_sizes: every width must be between 1 and 4096")
-
-    def __init__(self, observation_space, action_space, hyperparameters, seed):
-        super().__init__(observation_space, action_space, hyperparameters, seed)
-        torch.manual_seed(seed)
-        self.model = ActorCritic(observation_space, action_space, self.hp.hidden_sizes, self.hp.activation,
-                                 self.hp.log_std_init)
-        self.optimizer = torch.optim.RMSprop(self.model.parameters(), lr=self.hp.learning_rate, alpha=0.99,
-                                             eps=1e-5)
-
-    def predict(self, observations: np.ndarray) -> np.ndarray:
-        return self.model.greedy(observations)
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        return torch.optim.RMSprop(self.model.parameters(), lr=self.hp.learning_rate, alpha=0.99, eps=1e-5)
 
     def learn(self, ctx: TrainingContext) -> None:
         hp, model = self.hp, self.model
@@ -71,8 +44,7 @@ class A2C(Agent):
         updates = 0
         while not ctx.done:
             lr = hp.learning_rate * ((1.0 - ctx.budget_used) if hp.anneal_lr else 1.0)
-            for group in self.optimizer.param_groups:
-                group["lr"] = lr
+            self.set_learning_rate(lr)
             rollout = collector.collect(hp.n_steps, hp.gamma, hp.gae_lambda)
             valid = rollout.valid
             count = valid.sum().clamp(min=1.0)
@@ -96,9 +68,3 @@ class A2C(Agent):
                 ctx.log_train(pg_loss=float(pg_loss.detach()), v_loss=float(v_loss.detach()),
                               entropy=float(entropy.detach()), learning_rate=lr)
         envs.close()
-
-    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        return self.model.policy_tensors()
-
-    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
-        self.model.load_policy_tensors(tensors)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -17,6 +17,10 @@ class Hyperparameters(BaseModel):
     """Base of every agent's hyperparameters: typed, bounded, unknown keys and NaN refused."""
 
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+#: Widths of an MLP's hidden layers, each bounded.
+HiddenSizes = Annotated[list[Annotated[int, Field(ge=1, le=4096)]], Field(min_length=1, max_length=8)]
 
 
 class ExplorationHyperparameters(Hyperparameters):

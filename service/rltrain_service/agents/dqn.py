@@ -19,6 +19,7 @@ from pydantic import Field
 from rltrain_service.agents.base import Agent, TrainingContext
 from rltrain_service.agents.common import (
     ExplorationHyperparameters,
+    HiddenSizes,
     ReplayBuffer,
     adam,
     encode_observations,
@@ -54,9 +55,7 @@ class DQNHyperparameters(ExplorationHyperparameters):
     double_q: bool = Field(False, description="Double DQN: the online net picks a', the target net scores it.")
     loss: Literal["huber", "mse"] = Field("huber", description="TD loss.")
     max_grad_norm: float = Field(10.0, gt=0.0, le=1e6, description="Clip the gradient's global norm to this.")
-    hidden_sizes: list[int] = Field(
-        [256, 256], min_length=1, max_length=8, description="Widths of the hidden layers."
-    )
+    hidden_sizes: HiddenSizes = Field([256, 256], description="Widths of the hidden layers.")
     log_interval: int = Field(1000, ge=1, le=1_000_000, description="Env steps between training metrics.")
 
 
@@ -75,11 +74,6 @@ class DQN(Agent):
         "CartPole-v1": {"hidden_sizes": [128, 128], "gradient_steps": 64},
     }
     hp: DQNHyperparameters
-
-    @classmethod
-    def check_hyperparameters(cls, hp: DQNHyperparameters, observation_space) -> None:
-        if any(h < 1 or h > 4096 for h in hp.hidden_sizes):
-            raise ValueError("hidden_sizes: every width must be between 1 and 4096")
 
     @classmethod
     def estimate_resources(cls, hp, observation_space, action_space) -> tuple[int, int]:

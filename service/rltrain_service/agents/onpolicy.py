@@ -11,17 +11,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+from pydantic import Field
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from rltrain_service.agents.base import TrainingContext
-from rltrain_service.agents.common import encode_observations, flat_obs_dim
+from rltrain_service.agents.base import Agent, TrainingContext
+from rltrain_service.agents.common import HiddenSizes, Hyperparameters, adam, encode_observations, flat_obs_dim
 from rltrain_service.agents.networks import export_mlp, import_mlp, mlp
 
 
@@ -139,6 +140,51 @@ class ActorCritic(nn.Module):
         if self.continuous:
             with torch.no_grad():
                 self.log_std.copy_(torch.from_numpy(np.asarray(tensors["log_std"])))
+
+
+class ActorCriticHyperparameters(Hyperparameters):
+    """What every actor-critic agent has: parallel envs, the networks, the loss weights."""
+
+    n_envs: int = Field(8, ge=1, le=1024, description="Environments stepped side by side.")
+    learning_rate: float = Field(1e-3, gt=0.0, le=1.0, description="Optimizer step size.")
+    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount factor.")
+    ent_coef: float = Field(0.0, ge=0.0, le=10.0, description="Entropy bonus weight.")
+    vf_coef: float = Field(0.5, ge=0.0, le=10.0, description="Value loss weight.")
+    max_grad_norm: float = Field(0.5, gt=0.0, le=1e6, description="Clip the gradient's global norm to this.")
+    hidden_sizes: HiddenSizes = Field([64, 64], description="Hidden layer widths (actor and critic each).")
+    activation: Literal["tanh", "relu"] = Field("tanh", description="Hidden activation.")
+    log_std_init: float = Field(0.0, ge=-20.0, le=5.0, description="Gaussian policies: initial log std.")
+
+
+class ActorCriticAgent(Agent):
+    """Base of the policy-gradient agents: an ``ActorCritic`` model, its optimizer, its portable policy."""
+
+    observation_spaces = ("Box", "Discrete")
+    action_spaces = ("Discrete", "Box")
+    hp: ActorCriticHyperparameters
+
+    def __init__(self, observation_space, action_space, hyperparameters, seed):
+        super().__init__(observation_space, action_space, hyperparameters, seed)
+        torch.manual_seed(seed)
+        self.model = ActorCritic(observation_space, action_space, self.hp.hidden_sizes, self.hp.activation,
+                                 self.hp.log_std_init)
+        self.optimizer = self.make_optimizer()
+
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        return adam(self.model.parameters(), lr=self.hp.learning_rate, eps=1e-5)
+
+    def set_learning_rate(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
+    def predict(self, observations: np.ndarray) -> np.ndarray:
+        return self.model.greedy(observations)
+
+    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return self.model.policy_tensors()
+
+    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
+        self.model.load_policy_tensors(tensors)
 
 
 class Rollout(NamedTuple):

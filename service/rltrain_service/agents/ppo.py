@@ -13,20 +13,16 @@ early stop of the epochs once the approximate KL passes ``target_kl``.
 
 from __future__ import annotations
 
-from typing import Any, Literal
-
 import numpy as np
 import torch
 from pydantic import Field
 
-from rltrain_service.agents.base import Agent, TrainingContext
-from rltrain_service.agents.common import Hyperparameters, adam
-from rltrain_service.agents.onpolicy import ActorCritic, VectorCollector
+from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.onpolicy import ActorCriticAgent, ActorCriticHyperparameters, VectorCollector
 from rltrain_service.envs.catalog import make_vec_env
 
 
-class PPOHyperparameters(Hyperparameters):
-    n_envs: int = Field(8, ge=1, le=1024, description="Environments stepped side by side.")
+class PPOHyperparameters(ActorCriticHyperparameters):
     n_steps: int = Field(32, ge=1, le=100_000, description="Steps per environment per rollout.")
     batch_size: int = Field(256, ge=1, le=1_000_000, description="Minibatch size.")
     n_epochs: int = Field(20, ge=1, le=1000, description="Passes over each rollout.")
@@ -38,24 +34,16 @@ class PPOHyperparameters(Hyperparameters):
     anneal_clip_range: bool = Field(True, description="Decay the clip range linearly to 0 over the budget.")
     clip_range_vf: float | None = Field(None, gt=0.0, le=1e6, description="Clip the value change; null: off.")
     normalize_advantage: bool = Field(True, description="Normalise advantages per minibatch.")
-    ent_coef: float = Field(0.0, ge=0.0, le=10.0, description="Entropy bonus weight.")
-    vf_coef: float = Field(0.5, ge=0.0, le=10.0, description="Value loss weight.")
-    max_grad_norm: float = Field(0.5, gt=0.0, le=1e6, description="Clip the gradient's global norm to this.")
     target_kl: float | None = Field(None, gt=0.0, le=10.0, description="Stop the epochs past this KL; null: off.")
-    hidden_sizes: list[int] = Field([64, 64], min_length=1, max_length=8, description="Hidden layer widths.")
-    activation: Literal["tanh", "relu"] = Field("tanh", description="Hidden activation.")
-    log_std_init: float = Field(0.0, ge=-20.0, le=5.0, description="Gaussian policies: initial log std.")
 
 
-class PPO(Agent):
+class PPO(ActorCriticAgent):
     """PPO with a clipped objective and GAE, for Discrete or continuous (Box) actions."""
 
     name = "ppo"
     description = "Proximal Policy Optimization: clipped objective, GAE, minibatch epochs; discrete or Gaussian."
     paper = "https://arxiv.org/abs/1707.06347"
     Hyperparameters = PPOHyperparameters
-    observation_spaces = ("Box", "Discrete")
-    action_spaces = ("Discrete", "Box")
     env_defaults = {
         # The RL Zoo's CartPole settings with twice the environments and half the epochs: the same
         # sample budget per update at half the gradient steps (see docs/benchmarks.md).
@@ -74,20 +62,8 @@ class PPO(Agent):
 
     @classmethod
     def check_hyperparameters(cls, hp: PPOHyperparameters, observation_space) -> None:
-        if any(h < 1 or h > 4096 for h in hp.hidden_sizes):
-            raise ValueError("hidden_sizes: every width must be between 1 and 4096")
         if hp.n_envs * hp.n_steps > 1_000_000:
             raise ValueError("n_steps: n_envs * n_steps may be at most 1,000,000")
-
-    def __init__(self, observation_space, action_space, hyperparameters, seed):
-        super().__init__(observation_space, action_space, hyperparameters, seed)
-        torch.manual_seed(seed)
-        self.model = ActorCritic(observation_space, action_space, self.hp.hidden_sizes, self.hp.activation,
-                                 self.hp.log_std_init)
-        self.optimizer = adam(self.model.parameters(), lr=self.hp.learning_rate, eps=1e-5)
-
-    def predict(self, observations: np.ndarray) -> np.ndarray:
-        return self.model.greedy(observations)
 
     def learn(self, ctx: TrainingContext) -> None:
         hp, model = self.hp, self.model
@@ -97,8 +73,7 @@ class PPO(Agent):
         while not ctx.done:
             remaining = 1.0 - ctx.budget_used
             lr = hp.learning_rate * (remaining if hp.anneal_lr else 1.0)
-            for group in self.optimizer.param_groups:
-                group["lr"] = lr
+            self.set_learning_rate(lr)
             clip = hp.clip_range * (remaining if hp.anneal_clip_range else 1.0)
             rollout = collector.collect(hp.n_steps, hp.gamma, hp.gae_lambda)
             if ctx.stop_requested:
@@ -148,9 +123,3 @@ class PPO(Agent):
             if hp.target_kl is not None and np.mean(epoch_kl) > hp.target_kl:
                 break
         return {k: float(np.mean(v)) for k, v in stats.items() if v}
-
-    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        return self.model.policy_tensors()
-
-    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
-        self.model.load_policy_tensors(tensors)

@@ -12,58 +12,33 @@ baseline): G at a truncated step is r + gamma * V(s_final).
 
 from __future__ import annotations
 
-from typing import Any, Literal
-
 import numpy as np
 import torch
 from pydantic import Field
 
-from rltrain_service.agents.base import Agent, TrainingContext
-from rltrain_service.agents.common import Hyperparameters, adam, encode_observations
-from rltrain_service.agents.onpolicy import ActorCritic
+from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.common import encode_observations
+from rltrain_service.agents.onpolicy import ActorCriticAgent, ActorCriticHyperparameters
 from rltrain_service.envs.catalog import make_vec_env
 
 
-class ReinforceHyperparameters(Hyperparameters):
+class ReinforceHyperparameters(ActorCriticHyperparameters):
     n_envs: int = Field(8, ge=1, le=1024, description="Episodes played side by side per update.")
     learning_rate: float = Field(2e-3, gt=0.0, le=1.0, description="Adam step size.")
-    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount factor.")
     baseline: bool = Field(True, description="Subtract a learned state value from the returns.")
     normalize_advantage: bool = Field(True, description="Normalise (G - b) over each update's steps.")
     vf_coef: float = Field(0.5, ge=0.0, le=10.0, description="Baseline loss weight.")
-    ent_coef: float = Field(0.0, ge=0.0, le=10.0, description="Entropy bonus weight.")
-    max_grad_norm: float = Field(0.5, gt=0.0, le=1e6, description="Clip the gradient's global norm to this.")
     max_episode_steps: int = Field(10_000, ge=1, le=1_000_000, description="Safety cap on one update's length.")
-    hidden_sizes: list[int] = Field([64, 64], min_length=1, max_length=8, description="Hidden layer widths.")
-    activation: Literal["tanh", "relu"] = Field("tanh", description="Hidden activation.")
-    log_std_init: float = Field(0.0, ge=-20.0, le=5.0, description="Gaussian policies: initial log std.")
 
 
-class Reinforce(Agent):
+class Reinforce(ActorCriticAgent):
     """Monte-Carlo policy gradient with an optional learned baseline."""
 
     name = "reinforce"
     description = "REINFORCE: Monte-Carlo policy gradient over whole episodes, optional learned baseline."
     paper = "https://doi.org/10.1007/BF00992696"
     Hyperparameters = ReinforceHyperparameters
-    observation_spaces = ("Box", "Discrete")
-    action_spaces = ("Discrete", "Box")
     hp: ReinforceHyperparameters
-
-    @classmethod
-    def check_hyperparameters(cls, hp: ReinforceHyperparameters, observation_space) -> None:
-        if any(h < 1 or h > 4096 for h in hp.hidden_sizes):
-            raise ValueError("hidden_sizes: every width must be between 1 and 4096")
-
-    def __init__(self, observation_space, action_space, hyperparameters, seed):
-        super().__init__(observation_space, action_space, hyperparameters, seed)
-        torch.manual_seed(seed)
-        self.model = ActorCritic(observation_space, action_space, self.hp.hidden_sizes, self.hp.activation,
-                                 self.hp.log_std_init)
-        self.optimizer = adam(self.model.parameters(), lr=self.hp.learning_rate)
-
-    def predict(self, observations: np.ndarray) -> np.ndarray:
-        return self.model.greedy(observations)
 
     def _play_episodes(self, envs, ctx: TrainingContext, seed: int | None):
         """One episode per sub-env; returns stacked (observations, actions, rewards, mask) over time."""
@@ -143,9 +118,3 @@ class Reinforce(Agent):
                 ctx.log_train(pg_loss=float(pg_loss.detach()), v_loss=float(v_loss.detach()),
                               entropy=float(entropy.detach()))
         envs.close()
-
-    def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        return self.model.policy_tensors()
-
-    def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
-        self.model.load_policy_tensors(tensors)
