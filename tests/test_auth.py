@@ -131,3 +131,40 @@ def test_first_start_creates_one_key_readable_by_the_owner_only(tmp_path, databa
     assert ensure_first_key(db, settings) is None  # once only
     assert authenticate(db, settings, secret).user == "default"
     db.dispose()
+
+
+def test_keys_cli_creates_lists_and_revokes(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from rltrain_service.db.engine import Database
+    from rltrain_service.settings import Settings
+
+    env = {**os.environ, "RLTRAIN_DATA_DIR": str(tmp_path)}
+    env.pop("RLTRAIN_DATABASE_URL", None)
+
+    def rltrain(*args):
+        return subprocess.run([sys.executable, "-m", "rltrain.cli", "keys", *args], env=env, capture_output=True,
+                              text=True, timeout=60)
+
+    created = rltrain("create", "--user", "erin", "--name", "laptop")
+    assert created.returncode == 0, created.stderr
+    key_id, secret = created.stdout.split()[0], created.stdout.strip().splitlines()[-1]
+    assert secret.startswith("rlt_")
+    listed = rltrain("list")
+    assert key_id in listed.stdout and "erin" in listed.stdout and secret not in listed.stdout
+    settings = Settings(data_dir=tmp_path)
+    db = Database(settings.resolved_database_url())
+    from rltrain_service.auth import authenticate
+
+    assert authenticate(db, settings, secret).user == "erin"
+    assert rltrain("revoke", key_id).returncode == 0
+    assert "revoked" in rltrain("list").stdout
+    from rltrain_service.errors import Unauthorized
+
+    with pytest.raises(Unauthorized):
+        authenticate(db, settings, secret)
+    missing = rltrain("revoke", "key_nope")
+    assert missing.returncode != 0 and "no API key" in missing.stderr
+    db.dispose()

@@ -35,7 +35,8 @@ class AsyncClient(BaseClient):
     async def __aexit__(self, *exc: object) -> None:
         await self.aclose()
 
-    async def _request(self, method: str, path: str, *, retry: bool | None = None, **kwargs: Any) -> Any:
+    async def _request(self, method: str, path: str, *, retry: bool | None = None, raw: bool = False,
+                       **kwargs: Any) -> Any:
         """One API call. GETs and submissions (which carry an Idempotency-Key) are retried on transient
         failures: connection errors, 429 (after its Retry-After) and 502/503/504."""
         url = path if path.startswith("/healthz") else f"{API_PREFIX}{path}"
@@ -50,7 +51,7 @@ class AsyncClient(BaseClient):
                 await asyncio.sleep(self.backoff(attempt, None))
                 continue
             if last or response.status_code not in RETRY_STATUSES:
-                return self.parse(response)
+                return response if raw and response.is_success else self.parse(response)
             await asyncio.sleep(self.backoff(attempt, response.headers.get("retry-after")))
         raise AssertionError("unreachable")
 
@@ -106,7 +107,8 @@ class AsyncClient(BaseClient):
 
     async def download_checkpoint(self, job_id: str, checkpoint: str = "best",
                                   path: str | Path | None = None) -> bytes:
-        payload = await self._request("GET", f"/jobs/{job_id}/checkpoints/{checkpoint}/download")
+        response = await self._request("GET", f"/jobs/{job_id}/checkpoints/{checkpoint}/download", raw=True)
+        payload = self.verified_payload(response)
         if path is not None:
             Path(path).write_bytes(payload)
         return payload

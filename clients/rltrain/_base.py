@@ -9,7 +9,7 @@ from urllib.parse import urlencode, urlsplit, urlunsplit
 
 import httpx
 
-from rltrain._errors import NotFound, RLTrainError, Unauthorized, error_for
+from rltrain._errors import NotFound, RLTrainError, TransportError, Unauthorized, error_for
 
 DEFAULT_API_URL = "http://127.0.0.1:8000"
 API_PREFIX = "/api/v1"
@@ -57,6 +57,16 @@ class BaseClient:
         scheme = "wss" if parts.scheme == "https" else "ws"
         path = f"{parts.path}{API_PREFIX}/jobs/{job_id}/events"
         return urlunsplit((scheme, parts.netloc, path, urlencode({"after": after}), ""))
+
+    @staticmethod
+    def verified_payload(response: httpx.Response) -> bytes:
+        """A downloaded checkpoint's bytes, checked against the sha256 the server recorded for it."""
+        import hashlib
+
+        expected = response.headers.get("x-checkpoint-sha256")
+        if expected and hashlib.sha256(response.content).hexdigest() != expected:
+            raise TransportError("downloaded checkpoint does not match its sha256; the transfer was corrupted")
+        return response.content
 
     @staticmethod
     def parse(response: httpx.Response) -> Any:

@@ -38,7 +38,8 @@ class Client(BaseClient):
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _request(self, method: str, path: str, *, retry: bool | None = None, **kwargs: Any) -> Any:
+    def _request(self, method: str, path: str, *, retry: bool | None = None, raw: bool = False,
+                 **kwargs: Any) -> Any:
         """One API call. GETs and submissions (which carry an Idempotency-Key) are retried on transient
         failures: connection errors, 429 (after its Retry-After) and 502/503/504."""
         url = path if path.startswith("/healthz") else f"{API_PREFIX}{path}"
@@ -53,7 +54,7 @@ class Client(BaseClient):
                 time.sleep(self.backoff(attempt, None))
                 continue
             if last or response.status_code not in RETRY_STATUSES:
-                return self.parse(response)
+                return response if raw and response.is_success else self.parse(response)
             time.sleep(self.backoff(attempt, response.headers.get("retry-after")))
         raise AssertionError("unreachable")
 
@@ -115,7 +116,8 @@ class Client(BaseClient):
 
     def download_checkpoint(self, job_id: str, checkpoint: str = "best", path: str | Path | None = None) -> bytes:
         """The checkpoint's bytes (``best``, ``latest`` or an id), also written to ``path`` if given."""
-        payload = self._request("GET", f"/jobs/{job_id}/checkpoints/{checkpoint}/download")
+        response = self._request("GET", f"/jobs/{job_id}/checkpoints/{checkpoint}/download", raw=True)
+        payload = self.verified_payload(response)
         if path is not None:
             Path(path).write_bytes(payload)
         return payload

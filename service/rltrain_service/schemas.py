@@ -149,14 +149,6 @@ class PolicyTable(BaseModel):
     grid: list[list[str]] | None = None
 
 
-class EventPublic(BaseModel):
-    seq: int
-    type: Literal["status", "metric", "checkpoint", "log"]
-    job_id: str
-    time: datetime
-    data: dict[str, Any]
-
-
 class AgentInfo(BaseModel):
     name: str
     description: str
