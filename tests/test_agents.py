@@ -157,3 +157,13 @@ def test_pickle_never_reaches_the_checkpoint_reader(tmp_path):
     with pytest.raises(CheckpointFormatError):
         read_checkpoint(pickle.dumps(Exploit()))
     assert not marker.exists()
+
+
+def test_q_learning_binned_cartpole_reaches_a_100_episode_mean_of_475():
+    hooks = RecordingHooks()
+    config = TrainingConfig("q_learning", "CartPole-v1", {}, resolved(QLearning, "CartPole-v1"), seed=0,
+                            total_episodes=1500, eval_every_timesteps=None)
+    run_training(config, hooks)
+    returns = np.array([m[3]["return"] for m in hooks.of_kind("episode")])
+    means = np.convolve(returns, np.ones(100) / 100, mode="valid")
+    assert means.max() >= 475.0, means.max()

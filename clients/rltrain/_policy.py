@@ -68,10 +68,9 @@ class Policy:
         np = self._np
         if self._edges is None:
             return int(obs) - self._start
-        bins = len(self._edges[0]) + 1
         index = 0
         for value, edges in zip(np.asarray(obs, dtype=np.float64).reshape(-1), self._edges, strict=True):
-            index = index * bins + int(np.digitize(value, edges))
+            index = index * (len(edges) + 1) + int(np.digitize(value, edges))
         return index
 
     def _encode(self, observations: Sequence[Any]) -> Any:
