@@ -59,9 +59,12 @@ def main() -> None:
         "ours reinforce": ([A.ours("reinforce", s, 500_000, eval_every=10_000)[0] for s in seeds], 500_000),
     }
     rows += [table_row(k, v, b) for k, (v, b) in others.items()]
+    print("a2c/reinforce:", [(r["name"], r["solved"], r["steps"], r["train"]) for r in rows[-2:]], flush=True)
     pendulum = [A.ours("ppo", s, 200_000, env="Pendulum-v1", stop=-400.0, eval_every=10_000)[1] for s in seeds]
     grid = [A.q_learning_gridworld(s) for s in seeds]
     binned = [A.q_learning_cartpole(s) for s in seeds]
+    print("pendulum, gridworld, binned cartpole:", [max((m for _, m in h.episodes_at_eval), default=None)
+                                                    for h in pendulum], grid, binned, flush=True)
 
     lines = [
         f"# Benchmarks ({dt.date.today().isoformat()})",

@@ -19,6 +19,8 @@ from websockets.sync.client import connect
 from bench.agents import EVAL_EPISODES, EVAL_EVERY, ours
 
 SUBSCRIBERS = 10
+KEY = "rlt_bench-operator-key"
+AUTH = {"Authorization": f"Bearer {KEY}"}
 
 
 def _free_port() -> int:
@@ -31,7 +33,7 @@ def through_service(seed: int, budget: int = 100_000) -> tuple[float, int]:
     """Seconds from submit to the terminal status event, and how many events each subscriber saw."""
     data_dir = tempfile.mkdtemp(prefix="rltrain-bench-")
     port = _free_port()
-    env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_POLL_INTERVAL": "0.05"}
+    env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_POLL_INTERVAL": "0.05", "RLTRAIN_API_KEY": KEY}
     env.pop("RLTRAIN_DATABASE_URL", None)
     proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers", "1"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -51,10 +53,12 @@ def through_service(seed: int, budget: int = 100_000) -> tuple[float, int]:
         spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
                 "eval": {"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, "stop_on_eval_return": 475.0}
         started = time.perf_counter()
-        job_id = httpx.post(f"{url}/api/v1/jobs", json=spec).json()["id"]
+        response = httpx.post(f"{url}/api/v1/jobs", json=spec, headers=AUTH)
+        response.raise_for_status()
+        job_id = response.json()["id"]
 
         def subscribe(i: int) -> None:
-            with connect(f"ws://127.0.0.1:{port}/api/v1/jobs/{job_id}/events?after=0") as ws:
+            with connect(f"ws://127.0.0.1:{port}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH) as ws:
                 for message in ws:
                     counts[i] += 1
                     json.loads(message)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import signal
 import threading
 import time
@@ -20,6 +21,11 @@ log = logging.getLogger("rltrain.workers")
 
 def worker_process_main(settings_data: dict[str, Any], name: str) -> None:
     """Entry point of one worker process."""
+    # Size the native thread pools (OpenMP, OpenBLAS, MKL) before numpy and torch load them: pools as
+    # wide as the machine, in every worker at once, spin against each other and slow training.
+    threads = str(settings_data.get("torch_threads", 1))
+    for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(variable, threads)
     import torch
 
     from rltrain_service.worker.runner import Worker
