@@ -61,6 +61,10 @@ def test_list_paginates_with_cursor_and_filters(api):
     assert [j["agent"] for j in api.get(f"{API}/jobs", params={"env": "CartPole-v1"}).json()["data"]] == ["dqn"]
     assert api.get(f"{API}/jobs", params={"status": "running"}).json()["data"] == []
     assert api.get(f"{API}/jobs", params={"cursor": "garbage!"}).status_code == 422
+    import base64
+
+    huge = base64.urlsafe_b64encode(f"v1:{2**70}".encode()).decode().rstrip("=")
+    assert api.get(f"{API}/jobs", params={"cursor": huge}).status_code == 422
     assert api.get(f"{API}/jobs", params={"status": "bogus"}).status_code == 422
 
 

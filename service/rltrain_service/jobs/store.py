@@ -140,9 +140,10 @@ def _decode_cursor(cursor: str) -> int:
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
         version, _, pk = raw.partition(":")
-        if version != "v1":
+        value = int(pk)
+        if version != "v1" or not 0 < value < 2**62:
             raise ValueError
-        return int(pk)
+        return value
     except (ValueError, binascii.Error, UnicodeDecodeError):
         raise ValidationFailed.at(["cursor"], "not a cursor this server issued") from None
 

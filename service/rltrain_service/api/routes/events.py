@@ -8,8 +8,9 @@ socket reads at its own pace. After the terminal status event the socket closes 
 from __future__ import annotations
 
 import asyncio
+from typing import Annotated
 
-from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from pydantic_core import to_jsonable_python
 
@@ -43,7 +44,7 @@ def _presented_key(websocket: WebSocket) -> tuple[str | None, str | None]:
 
 
 @router.websocket("/jobs/{job_id}/events")
-async def job_events(websocket: WebSocket, job_id: str, after: int = 0) -> None:
+async def job_events(websocket: WebSocket, job_id: str, after: Annotated[int, Query(ge=0, le=2**62)] = 0) -> None:
     db: Database = websocket.app.state.db
     settings = websocket.app.state.settings
     interval: float = settings.events_poll_interval
