@@ -21,7 +21,8 @@ class EvalConfig(StrictModel):
 
 class CheckpointConfig(StrictModel):
     every_timesteps: int | None = Field(
-        None, ge=1, le=100_000_000, description="Save a periodic checkpoint every this many env steps."
+        10_000, ge=1, le=100_000_000,
+        description="Save a periodic (resumable) checkpoint every this many env steps; null: none.",
     )
     keep_last: int = Field(3, ge=1, le=100, description="Periodic checkpoints kept (best and final always are).")
 
