@@ -59,10 +59,7 @@ class A2C(ActorCriticAgent):
             v_loss = (((model.value(rollout.observations) - rollout.returns) ** 2) * valid).sum() / count
             entropy = (model.entropy(dist) * valid).sum() / count
             loss = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
-            self.optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), hp.max_grad_norm)
-            self.optimizer.step()
+            self.gradient_step(loss)
             updates += 1
             if updates % 100 == 0:
                 ctx.log_train(pg_loss=float(pg_loss.detach()), v_loss=float(v_loss.detach()),

@@ -173,6 +173,13 @@ class ActorCriticAgent(Agent):
     def make_optimizer(self) -> torch.optim.Optimizer:
         return adam(self.model.parameters(), lr=self.hp.learning_rate, eps=1e-5)
 
+    def gradient_step(self, loss: torch.Tensor) -> None:
+        """One optimizer step on ``loss``, with the gradient's global norm clipped to ``max_grad_norm``."""
+        self.optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.hp.max_grad_norm)
+        self.optimizer.step()
+
     def set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
             group["lr"] = lr

@@ -108,10 +108,7 @@ class PPO(ActorCriticAgent):
                 v_loss = ((new_values - rollout.returns[mb]) ** 2).mean()
                 entropy = model.entropy(dist).mean()
                 loss = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
-                self.optimizer.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), hp.max_grad_norm)
-                self.optimizer.step()
+                self.gradient_step(loss)
                 with torch.no_grad():
                     approx_kl = float(((ratio - 1) - log_ratio).mean())
                     stats["clip_frac"].append(float(((ratio - 1).abs() > clip).float().mean()))

@@ -109,10 +109,7 @@ class Reinforce(ActorCriticAgent):
             v_loss = ((values - ret_t) ** 2).mean() if hp.baseline else torch.zeros(())
             entropy = model.entropy(dist).mean()
             loss = pg_loss + hp.vf_coef * v_loss - hp.ent_coef * entropy
-            self.optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), hp.max_grad_norm)
-            self.optimizer.step()
+            self.gradient_step(loss)
             updates += 1
             if updates % 10 == 0:
                 ctx.log_train(pg_loss=float(pg_loss.detach()), v_loss=float(v_loss.detach()),

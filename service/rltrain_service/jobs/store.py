@@ -212,8 +212,7 @@ def list_checkpoints(db: Database, job_id: str, owner: str | None = None) -> lis
         return list(session.scalars(select(Checkpoint).where(Checkpoint.job_id == job_id).order_by(Checkpoint.pk)))
 
 
-def get_checkpoint(db: Database, job_id: str, ref: str, owner: str | None = None,
-                   with_payload: bool = True) -> Checkpoint:
+def get_checkpoint(db: Database, job_id: str, ref: str, owner: str | None = None) -> Checkpoint:
     """A checkpoint by id, or ``best`` (highest eval return) or ``latest`` (most recent)."""
     get_job(db, job_id, owner)
     query = select(Checkpoint).where(Checkpoint.job_id == job_id)
@@ -227,8 +226,8 @@ def get_checkpoint(db: Database, job_id: str, ref: str, owner: str | None = None
         query = query.where(Checkpoint.id == ref)
     with db.read() as session:
         checkpoint = session.scalars(query.limit(1)).first()
-        if checkpoint is not None and with_payload:
-            _ = checkpoint.payload
+        if checkpoint is not None:
+            _ = checkpoint.payload  # load the deferred bytes while the session is open
     if checkpoint is None:
         raise NotFound(f"job '{job_id}' has no checkpoint '{ref}'")
     return checkpoint
