@@ -21,6 +21,7 @@ from pydantic import Field
 from torch import nn
 from torch.distributions import Categorical, Normal
 
+from rltrain_service.agents import backprop
 from rltrain_service.agents.base import Agent, TrainingContext
 from rltrain_service.agents.common import HiddenSizes, Hyperparameters, adam, encode_observations, flat_obs_dim
 from rltrain_service.agents.networks import export_mlp, import_mlp, mlp
@@ -67,6 +68,8 @@ class ActorCritic(nn.Module):
         self.actor = mlp(obs_dim, hidden, out, activation, out_gain=0.01)
         self.critic = mlp(obs_dim, hidden, 1, activation, out_gain=1.0)
         self.activation = activation
+        self.actor_layers = backprop.linear_layers(self.actor)
+        self.critic_layers = backprop.linear_layers(self.critic)
         if self.continuous:
             self.log_std = nn.Parameter(torch.full((out,), float(log_std_init)))
             self.low = torch.as_tensor(action_space.low, dtype=torch.float32)
@@ -82,22 +85,29 @@ class ActorCritic(nn.Module):
         return Categorical(logits=out)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(actions, their log-probabilities, state values) for a batch, without Distribution objects:
-        this runs once per vector step, where their construction and argument checks cost more than the
+        """(actions, their log-probabilities, state values) for a batch, without autograd, modules or
+        Distribution objects: this runs once per vector step, where their overhead costs more than the
         network itself."""
-        out = self.actor(obs)
+        out, _ = backprop.forward(self.actor_layers, obs, self.activation)
         if self.continuous:
             noise = torch.randn_like(out)
             actions = out + self.log_std.exp() * noise
             log_probs = (-0.5 * noise**2 - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         else:
             log_all = torch.log_softmax(out, dim=-1)
-            actions = torch.multinomial(log_all.exp(), 1).squeeze(1)
+            # Inverse-CDF sampling: one uniform draw per row against the cumulative probabilities.
+            cdf = log_all.exp().cumsum(1)
+            below = torch.rand(out.shape[0], 1) > cdf
+            actions = below.sum(1).clamp_(max=out.shape[1] - 1)
             log_probs = log_all.gather(1, actions.unsqueeze(1)).squeeze(1)
-        return actions, log_probs, self.critic(obs).squeeze(-1)
+        return actions, log_probs, self.value_no_grad(obs)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
+
+    def value_no_grad(self, obs: torch.Tensor) -> torch.Tensor:
+        """V(s) for a batch, outside autograd (collection, bootstrapping)."""
+        return backprop.forward(self.critic_layers, obs, self.activation)[0].squeeze(-1)
 
     def log_prob(self, dist, actions: torch.Tensor) -> torch.Tensor:
         return dist.log_prob(actions).sum(-1) if self.continuous else dist.log_prob(actions)
@@ -168,6 +178,7 @@ class ActorCriticAgent(Agent):
         torch.manual_seed(seed)
         self.model = ActorCritic(observation_space, action_space, self.hp.hidden_sizes, self.hp.activation,
                                  self.hp.log_std_init)
+        self.parameters = list(self.model.parameters())
         self.optimizer = self.make_optimizer()
 
     def make_optimizer(self) -> torch.optim.Optimizer:
@@ -177,7 +188,7 @@ class ActorCriticAgent(Agent):
         """One optimizer step on ``loss``, with the gradient's global norm clipped to ``max_grad_norm``."""
         self.optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.hp.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(self.parameters, self.hp.max_grad_norm, foreach=True)
         self.optimizer.step()
 
     def set_learning_rate(self, lr: float) -> None:
@@ -260,12 +271,10 @@ class VectorCollector:
             actions[t] = action
             r, terminated, truncated, ok = self._step(action)
             if truncated.any():
-                with torch.no_grad():
-                    final_values = model.value(torch.from_numpy(self.final_obs)).numpy()
+                final_values = model.value_no_grad(torch.from_numpy(self.final_obs)).numpy()
                 r = bootstrap_truncated(r, truncated, terminated, final_values, gamma)
             rewards[t], ends[t], valid[t] = r, terminated | truncated, ok
-        with torch.no_grad():
-            last_values = model.value(torch.from_numpy(self.obs)).numpy()
+        last_values = model.value_no_grad(torch.from_numpy(self.obs)).numpy()
         # An autoreset step's "next state" is a new episode: cut the recursion there as well.
         advantages, returns = compute_gae(rewards, values, ends | (valid == 0), last_values, gamma, gae_lambda)
         flat = (n_steps * self.n,)

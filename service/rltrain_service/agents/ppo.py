@@ -13,10 +13,12 @@ early stop of the epochs once the approximate KL passes ``target_kl``.
 
 from __future__ import annotations
 
-import numpy as np
+import math
+
 import torch
 from pydantic import Field
 
+from rltrain_service.agents import backprop
 from rltrain_service.agents.base import TrainingContext
 from rltrain_service.agents.onpolicy import ActorCriticAgent, ActorCriticHyperparameters, VectorCollector
 from rltrain_service.envs.catalog import make_vec_env
@@ -83,40 +85,85 @@ class PPO(ActorCriticAgent):
         envs.close()
 
     def _update(self, rollout, clip: float, generator: torch.Generator) -> dict[str, float]:
-        hp, model = self.hp, self.model
+        hp = self.hp
         index = torch.nonzero(rollout.valid).squeeze(1)  # autoreset steps are not transitions
         n = index.numel()
-        stats: dict[str, list[float]] = {"pg_loss": [], "v_loss": [], "entropy": [], "approx_kl": [], "clip_frac": []}
+        stats: list[torch.Tensor] = []
         for _ in range(hp.n_epochs):
             order = index[torch.randperm(n, generator=generator)]
-            epoch_kl = []
+            epoch_stats = []
             for start in range(0, n, hp.batch_size):
                 mb = order[start : start + hp.batch_size]
-                obs = rollout.observations[mb]
-                dist = model.distribution(obs)
-                new_log_prob = model.log_prob(dist, rollout.actions[mb])
-                log_ratio = new_log_prob - rollout.log_probs[mb]
-                ratio = log_ratio.exp()
-                advantages = rollout.advantages[mb]
-                if hp.normalize_advantage and mb.numel() > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
-                new_values = model.value(obs)
-                if hp.clip_range_vf is not None:
-                    old = rollout.values[mb]
-                    new_values = old + torch.clamp(new_values - old, -hp.clip_range_vf, hp.clip_range_vf)
-                v_loss = ((new_values - rollout.returns[mb]) ** 2).mean()
-                entropy = model.entropy(dist).mean()
-                loss = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
-                self.gradient_step(loss)
-                with torch.no_grad():
-                    approx_kl = float(((ratio - 1) - log_ratio).mean())
-                    stats["clip_frac"].append(float(((ratio - 1).abs() > clip).float().mean()))
-                stats["pg_loss"].append(float(pg_loss.detach()))
-                stats["v_loss"].append(float(v_loss.detach()))
-                stats["entropy"].append(float(entropy.detach()))
-                stats["approx_kl"].append(approx_kl)
-                epoch_kl.append(approx_kl)
-            if hp.target_kl is not None and np.mean(epoch_kl) > hp.target_kl:
+                epoch_stats.append(self._minibatch_gradients(
+                    rollout.observations[mb], rollout.actions[mb], rollout.log_probs[mb],
+                    rollout.advantages[mb], rollout.returns[mb], rollout.values[mb], clip))
+                torch.nn.utils.clip_grad_norm_(self.parameters, hp.max_grad_norm, foreach=True)
+                self.optimizer.step()
+            stats += epoch_stats
+            if hp.target_kl is not None and float(torch.stack(epoch_stats)[:, 3].mean()) > hp.target_kl:
                 break
-        return {k: float(np.mean(v)) for k, v in stats.items() if v}
+        means = torch.stack(stats).mean(0).tolist()
+        return dict(zip(("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac"), means, strict=True))
+
+    @torch.no_grad()
+    def _minibatch_gradients(self, obs, actions, old_log_probs, advantages, returns, old_values,
+                             clip: float) -> torch.Tensor:
+        """Set the parameters' ``.grad`` to the gradient of the PPO loss on one minibatch.
+
+        The chain rule is written out (see ``backprop``); ``tests/test_backprop.py`` checks it against
+        autograd on the loss of this module's docstring. Returns (pg_loss, v_loss, entropy, approx_kl,
+        clip_frac) as one tensor.
+        """
+        hp, model = self.hp, self.model
+        n = obs.shape[0]
+        out, actor_inputs = backprop.forward(model.actor_layers, obs, model.activation)
+        values, critic_inputs = backprop.forward(model.critic_layers, obs, model.activation)
+        values = values.squeeze(1)
+        if model.continuous:
+            std = model.log_std.exp()
+            z = (actions - out) / std  # the sampled noise, in units of std
+            new_log_prob = (-0.5 * z * z - model.log_std - 0.5 * math.log(2 * math.pi)).sum(1)
+            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + model.log_std).sum()
+        else:
+            log_p = torch.log_softmax(out, dim=1)
+            p = log_p.exp()
+            new_log_prob = log_p.gather(1, actions.unsqueeze(1)).squeeze(1)
+            entropy_each = -(p * log_p).sum(1)
+            entropy = entropy_each.mean()
+        log_ratio = new_log_prob - old_log_probs
+        ratio = log_ratio.exp()
+        if hp.normalize_advantage and n > 1:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        unclipped = -advantages * ratio
+        clipped = -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)
+        pg_loss = torch.maximum(unclipped, clipped).mean()
+        # d(pg_loss)/d(log pi(a|s)): where the clipped term is the larger one it is flat in the ratio.
+        grad_log_prob = torch.where(unclipped >= clipped, unclipped, 0.0) / n
+        if hp.clip_range_vf is not None:
+            change = values - old_values
+            predicted = old_values + torch.clamp(change, -hp.clip_range_vf, hp.clip_range_vf)
+            value_flows = change.abs() < hp.clip_range_vf
+        else:
+            predicted, value_flows = values, None
+        value_error = predicted - returns
+        v_loss = value_error.square().mean()
+        grad_values = (2.0 * hp.vf_coef / n) * value_error
+        if value_flows is not None:
+            grad_values = grad_values * value_flows
+
+        # loss = pg_loss - ent_coef * entropy + vf_coef * v_loss, back through each head.
+        if model.continuous:
+            # d log pi / d mean = z / std; d log pi / d log_std = z^2 - 1; d entropy / d log_std = 1.
+            grad_out = grad_log_prob.unsqueeze(1) * z / std
+            model.log_std.grad = (grad_log_prob.unsqueeze(1) * (z * z - 1.0)).sum(0) - hp.ent_coef
+        else:
+            # d log pi(a) / d logits = onehot(a) - p; d entropy / d logits = -p (log p + entropy).
+            one_hot = torch.zeros_like(p).scatter_(1, actions.unsqueeze(1), 1.0)
+            grad_out = grad_log_prob.unsqueeze(1) * (one_hot - p)
+            if hp.ent_coef:
+                grad_out += (hp.ent_coef / n) * p * (log_p + entropy_each.unsqueeze(1))
+        backprop.backward(model.actor_layers, actor_inputs, grad_out, model.activation)
+        backprop.backward(model.critic_layers, critic_inputs, grad_values.unsqueeze(1), model.activation)
+        approx_kl = ((ratio - 1) - log_ratio).mean()
+        clip_frac = ((ratio - 1).abs() > clip).float().mean()
+        return torch.stack([pg_loss, v_loss, entropy, approx_kl, clip_frac])

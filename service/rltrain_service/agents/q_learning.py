@@ -19,6 +19,7 @@ from pydantic import Field
 
 from rltrain_service.agents.base import Agent, TrainingContext
 from rltrain_service.agents.common import ExplorationHyperparameters
+from rltrain_service.agents.schedules import exponential_decay
 
 MAX_TABLE_STATES = 2_000_000
 
@@ -28,6 +29,10 @@ class QLearningHyperparameters(ExplorationHyperparameters):
         "q_learning", description="q_learning bootstraps from max Q(s', .), sarsa from Q(s', a') of the next action."
     )
     learning_rate: float = Field(0.1, gt=0.0, le=1.0, description="alpha, the step size of the TD update.")
+    learning_rate_decay: float = Field(
+        1.0, gt=0.0, le=1.0, description="alpha is multiplied by this after every episode (1: constant)."
+    )
+    learning_rate_final: float = Field(0.0, ge=0.0, le=1.0, description="alpha never decays below this.")
     gamma: float = Field(0.95, ge=0.0, le=1.0, description="Discount factor.")
     bins: Annotated[int, Field(ge=0, le=100)] | list[Annotated[int, Field(ge=0, le=100)]] = Field(
         10, description="Box observations: cut points per dimension (bins + 1 cells), one number or one per dimension."
@@ -110,6 +115,12 @@ class QLearning(Agent):
             self.cells = [len(e) + 1 for e in self.edges]
             self.n_states = int(np.prod(self.cells))
         self.q_table = np.zeros((self.n_states, self.n_actions), dtype=np.float64)
+        self.alpha = self.hp.learning_rate
+
+    def alpha_at(self, episode: int) -> float:
+        """The TD step size for an episode: decayed once per finished episode, as epsilon is."""
+        return exponential_decay(episode, self.hp.learning_rate, self.hp.learning_rate_decay,
+                                 min(self.hp.learning_rate_final, self.hp.learning_rate))
 
     def state_index(self, obs: Any) -> int:
         """The table row of one raw observation."""
@@ -135,7 +146,7 @@ class QLearning(Agent):
         next_value = q[next_state].max() if next_action is None else q[next_state, next_action]
         future = 0.0 if terminated else self.hp.gamma * next_value
         td_error = reward + future - q[state, action]
-        q[state, action] += self.hp.learning_rate * td_error
+        q[state, action] += self.alpha * td_error
         return float(td_error)
 
     def learn(self, ctx: TrainingContext) -> None:
@@ -153,6 +164,7 @@ class QLearning(Agent):
 
         while not ctx.done:
             epsilon = schedule.value(ctx.episodes, ctx.budget_used)
+            self.alpha = self.alpha_at(ctx.episodes)
             state = self.state_index(obs)
             action = choose(state, epsilon)
             episode_return, length, done = 0.0, 0, False

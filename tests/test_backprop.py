@@ -1,0 +1,93 @@
+"""The hand-written backward passes give autograd's gradients, for the MLPs and for the whole PPO loss."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Categorical, Normal
+
+from rltrain_service.agents import backprop
+from rltrain_service.agents.networks import mlp
+from rltrain_service.agents.ppo import PPO, PPOHyperparameters
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+@pytest.mark.parametrize("hidden", [[5], [7, 6], [8, 8, 8]])
+def test_mlp_backward_matches_autograd(activation, hidden):
+    torch.manual_seed(0)
+    net = mlp(3, hidden, 2, activation, out_gain=1.0)
+    x = torch.randn(11, 3)
+    upstream = torch.randn(11, 2)
+
+    (net(x) * upstream).sum().backward()
+    expected = [p.grad.clone() for p in net.parameters()]
+    for p in net.parameters():
+        p.grad = None
+
+    layers = backprop.linear_layers(net)
+    out, inputs = backprop.forward(layers, x, activation)
+    torch.testing.assert_close(out, net(x).detach())
+    backprop.backward(layers, inputs, upstream, activation)
+    for got, want in zip((p.grad for p in net.parameters()), expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+def reference_ppo_loss(agent: PPO, obs, actions, old_log_probs, advantages, returns, old_values, clip):
+    """The PPO loss as ppo.py's docstring states it, written with autograd and torch.distributions."""
+    hp, model = agent.hp, agent.model
+    out = model.actor(obs)
+    if model.continuous:
+        dist = Normal(out, model.log_std.exp().expand_as(out))
+        new_log_prob, entropy = dist.log_prob(actions).sum(-1), dist.entropy().sum(-1).mean()
+    else:
+        dist = Categorical(logits=out)
+        new_log_prob, entropy = dist.log_prob(actions), dist.entropy().mean()
+    ratio = (new_log_prob - old_log_probs).exp()
+    if hp.normalize_advantage:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
+    values = model.critic(obs).squeeze(-1)
+    if hp.clip_range_vf is not None:
+        values = old_values + torch.clamp(values - old_values, -hp.clip_range_vf, hp.clip_range_vf)
+    v_loss = ((values - returns) ** 2).mean()
+    return pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss, (pg_loss, v_loss, entropy)
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+@pytest.mark.parametrize("options", [
+    {},
+    {"ent_coef": 0.05, "activation": "relu"},
+    {"clip_range_vf": 0.1, "normalize_advantage": False, "hidden_sizes": [16, 16, 16]},
+])
+def test_ppo_minibatch_gradients_match_autograd(env_id, options):
+    env = gym.make(env_id)
+    agent = PPO(env.observation_space, env.action_space, PPOHyperparameters(**options), seed=0)
+    model = agent.model
+    n = 64
+    torch.manual_seed(1)
+    obs = torch.randn(n, env.observation_space.shape[0])
+    with torch.no_grad():
+        # Old log-probabilities near the current ones, so some ratios fall inside the clip range and some outside.
+        actions, log_probs, values = model.sample(obs)
+    old_log_probs = log_probs + 0.3 * torch.randn(n)
+    old_values = values + 0.2 * torch.randn(n)
+    advantages, returns = torch.randn(n), torch.randn(n)
+    clip = 0.2
+    batch = (obs, actions, old_log_probs, advantages, returns, old_values, clip)
+
+    loss, parts = reference_ppo_loss(agent, *batch)
+    loss.backward()
+    expected = [p.grad.clone() for p in agent.parameters]
+    for p in agent.parameters:
+        p.grad = None
+
+    stats = agent._minibatch_gradients(*batch)
+    for got, want in zip((p.grad for p in agent.parameters), expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(stats[:3].numpy(), [float(v.detach()) for v in parts], rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        ratio = (model.log_prob(model.distribution(obs), actions) - old_log_probs).exp()
+    assert 0.0 < float(stats[4]) < 1.0  # the test covers both branches of the clip
+    assert float(stats[4]) == pytest.approx(float(((ratio - 1).abs() > clip).float().mean()))
