@@ -104,17 +104,25 @@ def main() -> None:
         f"{', '.join(fmt(b[1]) for b in binned)}.",
     ]
     if not args.skip_service:
-        service = [S.through_service(s) for s in seeds[:3]]
-        local = [S.in_process(s) for s in seeds[:3]]
-        ratio_service = statistics.median(s[0] / x for s, x in zip(service, local, strict=True))
+        service, local = [], []
+        for seed in seeds:  # alternating, so drifts in the machine's speed hit both sides alike
+            service.append(S.through_service(seed))
+            local.append(S.in_process(seed))
+            print(f"service seed {seed}: {service[-1][0]:.2f} s vs in-process {local[-1]:.2f} s", flush=True)
+        ratios = [s[0] / x for s, x in zip(service, local, strict=True)]
+        cpu = {name: statistics.median(s[2][name] for s in service) for name in service[0][2]}
         lines += [
             "",
             f"Through the service (`rltrain serve --workers 1`, submit -> terminal event, {S.SUBSCRIBERS} WebSocket",
-            "subscribers attached) against the same PPO job in-process, wall seconds per seed:",
+            "subscribers attached) against the same PPO job in-process, wall seconds per seed, run alternately:",
             "",
             f"- service: {', '.join(fmt(s[0], 2) for s in service)}; "
-            f"in-process: {', '.join(fmt(x, 2) for x in local)}; median ratio {fmt(ratio_service, 3)} "
-            f"(every subscriber saw at least {min(s[1] for s in service)} events).",
+            f"in-process: {', '.join(fmt(x, 2) for x in local)}.",
+            f"- ratio per seed: {', '.join(fmt(r, 3) for r in ratios)}; median {fmt(statistics.median(ratios), 3)}; "
+            f"sum of service seconds / sum of in-process seconds "
+            f"{fmt(sum(s[0] for s in service) / sum(local), 3)}.",
+            f"- every subscriber saw at least {min(s[1] for s in service)} events; CPU seconds per job (median): "
+            + ", ".join(f"{name} {fmt(value, 2)}" for name, value in cpu.items()) + ".",
         ]
     report = "\n".join(lines) + "\n"
     print(report)

@@ -29,8 +29,27 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def through_service(seed: int, budget: int = 100_000) -> tuple[float, int]:
-    """Seconds from submit to the terminal status event, and how many events each subscriber saw."""
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of one process so far (Linux /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(c) for c in f.read().split()]
+    except OSError:
+        return []
+
+
+def through_service(seed: int, budget: int = 100_000) -> tuple[float, int, dict[str, float]]:
+    """Seconds from submit to the terminal status event, how many events each subscriber saw, and
+    the CPU seconds the API process, the workers and this process's subscribers spent meanwhile."""
     data_dir = tempfile.mkdtemp(prefix="rltrain-bench-")
     port = _free_port()
     env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_POLL_INTERVAL": "0.05", "RLTRAIN_API_KEY": KEY}
@@ -48,8 +67,17 @@ def through_service(seed: int, budget: int = 100_000) -> tuple[float, int]:
                 if time.monotonic() > deadline:
                     raise
             time.sleep(0.1)
-        time.sleep(3.0)  # let the worker process finish importing before the clock starts
+        # A one-episode job first, so the clock starts once the worker has started up and claimed work.
+        first = httpx.post(f"{url}/api/v1/jobs", headers=AUTH, json={
+            "agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 1, "seed": 0}).json()["id"]
+        while httpx.get(f"{url}/api/v1/jobs/{first}", headers=AUTH).json()["status"] != "succeeded":
+            if time.monotonic() > deadline:
+                raise TimeoutError("the worker did not finish the warm-up job within 60 s")
+            time.sleep(0.1)
         counts = [0] * SUBSCRIBERS
+        processes = {"api": [proc.pid], "workers": _children(proc.pid)}
+        cpu_before = {name: sum(_cpu_seconds(p) for p in pids) for name, pids in processes.items()}
+        own_before = time.process_time()
         spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
                 "eval": {"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, "stop_on_eval_return": 475.0}
         started = time.perf_counter()
@@ -69,7 +97,9 @@ def through_service(seed: int, budget: int = 100_000) -> tuple[float, int]:
         for t in threads:
             t.join(600)
         elapsed = time.perf_counter() - started
-        return elapsed, min(counts)
+        cpu = {name: sum(_cpu_seconds(p) for p in pids) - cpu_before[name] for name, pids in processes.items()}
+        cpu["subscribers"] = time.process_time() - own_before
+        return elapsed, min(counts) if counts else 0, cpu
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)

@@ -27,9 +27,10 @@ def test_mlp_backward_matches_autograd(activation, hidden):
         p.grad = None
 
     layers = backprop.linear_layers(net)
-    out, inputs = backprop.forward(layers, x, activation)
-    torch.testing.assert_close(out, net(x).detach())
-    backprop.backward(layers, inputs, upstream, activation)
+    with torch.no_grad():
+        out, inputs = backprop.forward(layers, x, activation)
+        torch.testing.assert_close(out, net(x))
+        backprop.backward(layers, inputs, upstream, activation)
     for got, want in zip((p.grad for p in net.parameters()), expected, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 

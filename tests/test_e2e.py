@@ -184,3 +184,19 @@ def test_many_idle_subscribers_do_not_hold_a_job_back(server, client):
     finally:
         for ws in sockets:
             ws.close()
+
+
+def test_serve_wakes_its_worker_when_a_job_is_queued(tmp_path):
+    # Polling alone would leave the job queued for up to a minute; serve's wake-up starts it at once.
+    running = start_server(tmp_path, workers=1, RLTRAIN_POLL_INTERVAL="60")
+    try:
+        with Client(running.url, api_key=OPERATOR_KEY) as c:
+            warm = c.wait(c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=1, seed=0).id, timeout=90)
+            assert warm.status == "succeeded"  # the worker is up and idle, in its minute-long sleep
+            time.sleep(0.5)
+            started = time.monotonic()
+            job = c.wait(c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=5, seed=1).id, timeout=30)
+            assert job.status == "succeeded"
+            assert time.monotonic() - started < 5.0
+    finally:
+        running.stop()

@@ -10,7 +10,8 @@ autograd.
 A network is a list of ``(weight, bias)`` pairs taken from an ``nn.Sequential`` of ``nn.Linear`` layers
 (``weight`` is ``(out, in)``, as torch stores it). ``forward`` keeps the input of every layer;
 ``backward`` turns the gradient of the loss with respect to the output into ``.grad`` of every weight
-and bias, ready for a torch optimizer.
+and bias, ready for a torch optimizer. Both run under ``torch.no_grad()`` (the caller's: entering it on
+every call would cost more than a small layer).
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ def linear_layers(net: nn.Sequential) -> Layers:
     return [(m.weight, m.bias) for m in net if isinstance(m, nn.Linear)]
 
 
-@torch.no_grad()
 def forward(layers: Layers, x: torch.Tensor, activation: str) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """The network's output for a batch, and the input each layer saw (what ``backward`` needs)."""
     inputs = []
@@ -40,7 +40,6 @@ def forward(layers: Layers, x: torch.Tensor, activation: str) -> tuple[torch.Ten
     return h, inputs
 
 
-@torch.no_grad()
 def backward(layers: Layers, inputs: list[torch.Tensor], grad_output: torch.Tensor, activation: str) -> None:
     """Set ``.grad`` of every weight and bias from d(loss)/d(output) of a ``forward`` pass.
 

@@ -85,9 +85,9 @@ class ActorCritic(nn.Module):
         return Categorical(logits=out)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(actions, their log-probabilities, state values) for a batch, without autograd, modules or
-        Distribution objects: this runs once per vector step, where their overhead costs more than the
-        network itself."""
+        """(actions, their log-probabilities, state values) for a batch, without modules or Distribution
+        objects: this runs once per vector step, where their overhead costs more than the network itself.
+        Call it under ``torch.no_grad()``."""
         out, _ = backprop.forward(self.actor_layers, obs, self.activation)
         if self.continuous:
             noise = torch.randn_like(out)
@@ -105,6 +105,7 @@ class ActorCritic(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
+    @torch.no_grad()
     def value_no_grad(self, obs: torch.Tensor) -> torch.Tensor:
         """V(s) for a batch, outside autograd (collection, bootstrapping)."""
         return backprop.forward(self.critic_layers, obs, self.activation)[0].squeeze(-1)
@@ -123,7 +124,7 @@ class ActorCritic(nn.Module):
 
     def greedy(self, observations: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            out = self.actor(self.encode(observations))
+            out, _ = backprop.forward(self.actor_layers, self.encode(observations), self.activation)
             if self.continuous:
                 return torch.clamp(out, self.low, self.high).numpy()
             return out.argmax(dim=1).numpy()

@@ -47,9 +47,12 @@ class PPO(ActorCriticAgent):
     paper = "https://arxiv.org/abs/1707.06347"
     Hyperparameters = PPOHyperparameters
     env_defaults = {
-        # The RL Zoo's CartPole settings with twice the environments and half the epochs: the same
-        # sample budget per update at half the gradient steps (see docs/benchmarks.md).
-        "CartPole-v1": {"n_envs": 16, "n_steps": 32, "batch_size": 256, "n_epochs": 10},
+        # The RL Zoo's CartPole settings (gamma 0.98, GAE lambda 0.8, minibatches of 256, linear decay of
+        # the step size and the clip range) with four times the environments, 32x32 networks, a step size
+        # of 2e-3 and 8 epochs: as sample-efficient, at several times the steps per second on a CPU
+        # (docs/benchmarks.md).
+        "CartPole-v1": {"n_envs": 32, "n_steps": 16, "batch_size": 256, "n_epochs": 8, "learning_rate": 2e-3,
+                        "hidden_sizes": [32, 32]},
         "Pendulum-v1": {
             "n_envs": 4, "n_steps": 1024, "batch_size": 64, "n_epochs": 10, "learning_rate": 1e-3,
             "gamma": 0.9, "gae_lambda": 0.95, "clip_range": 0.2, "anneal_clip_range": False, "ent_coef": 0.0,

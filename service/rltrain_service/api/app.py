@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, Depends, FastAPI
@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, FastAPI
 from rltrain_service import __version__
 from rltrain_service.api.deps import get_principal
 from rltrain_service.api.errors import BodySizeLimit, install_error_handlers
+from rltrain_service.api.event_feed import EventFeed
 from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, jobs
 from rltrain_service.db.engine import Database
@@ -19,21 +20,25 @@ from rltrain_service.settings import Settings, load_plugins
 API_PREFIX = "/api/v1"
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, on_job_queued: Callable[[], None] | None = None) -> FastAPI:
+    """The API. ``on_job_queued`` is called after a job enters the queue (``serve`` wakes its workers)."""
     settings = settings or Settings()
     load_plugins(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.db = Database(settings.resolved_database_url())
+        app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
         try:
             yield
         finally:
+            await app.state.event_feed.close()
             app.state.db.dispose()
 
     app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan,
                   description="Submit reinforcement-learning training jobs, follow them live, fetch the policy.")
     app.state.settings = settings
+    app.state.on_job_queued = on_job_queued or (lambda: None)
     app.state.submission_limiter = SubmissionLimiter(settings.max_submissions_per_minute)
     install_error_handlers(app)
 

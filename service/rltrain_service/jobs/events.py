@@ -9,7 +9,7 @@ from datetime import datetime
 from typing import Any
 
 from pydantic_core import to_jsonable_python
-from sqlalchemy import select, update
+from sqlalchemy import insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.models import Event, Job, utcnow
@@ -34,11 +34,13 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
     ).scalar_one()
     first = last - len(events) + 1
     now = utcnow()
-    session.add_all(
-        Event(job_id=job_id, seq=first + i, type=e.type, kind=e.kind, timestep=e.timestep, episode=e.episode,
-              time=e.time or now, data=to_jsonable_python(e.data))
+    # One executemany of plain rows: the ORM's unit of work would cost ~10x more per event, and workers
+    # write events from the training thread.
+    session.execute(insert(Event), [
+        {"job_id": job_id, "seq": first + i, "type": e.type, "kind": e.kind, "timestep": e.timestep,
+         "episode": e.episode, "time": e.time or now, "data": to_jsonable_python(e.data)}
         for i, e in enumerate(events)
-    )
+    ])
     return last
 
 

@@ -156,23 +156,20 @@ def save_checkpoint(db: Database, claim: Claim, *, kind: str, timestep: int, epi
     """
     with db.write() as session:
         job = _held_job(session, claim)
-        append_events(session, job.id, pending)
+        if kind in ("periodic", "best"):
+            keep = keep_last if kind == "periodic" else 1
+            # Before the new one is added: of the stored ones, all but the newest keep - 1 go.
+            stale = (select(Checkpoint.pk).where(Checkpoint.job_id == job.id, Checkpoint.kind == kind)
+                     .order_by(Checkpoint.pk.desc()).offset(keep - 1))
+            session.execute(delete(Checkpoint).where(Checkpoint.pk.in_(stale.scalar_subquery())))
         checkpoint = Checkpoint(
             id=f"ckpt_{secrets.token_hex(8)}", job_id=job.id, kind=kind, timestep=timestep, episode=episode,
             eval_return=eval_return, sha256=hashlib.sha256(payload).hexdigest(), size_bytes=len(payload),
             created_at=utcnow(), payload=payload,
         )
         session.add(checkpoint)
-        session.flush()
-        keep = keep_last if kind == "periodic" else 1
-        if kind in ("periodic", "best"):
-            stale = session.scalars(
-                select(Checkpoint.pk).where(Checkpoint.job_id == job.id, Checkpoint.kind == kind)
-                .order_by(Checkpoint.pk.desc()).offset(keep)
-            ).all()
-            if stale:
-                session.execute(delete(Checkpoint).where(Checkpoint.pk.in_(stale)))
-        append_events(session, job.id, [NewEvent("checkpoint", checkpoint_public(checkpoint))])
+        # The metrics written before it, then the checkpoint event, in one insert.
+        append_events(session, job.id, [*pending, NewEvent("checkpoint", checkpoint_public(checkpoint))])
         return checkpoint
 
 

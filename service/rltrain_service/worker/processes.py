@@ -19,8 +19,9 @@ from rltrain_service.settings import Settings, load_plugins
 log = logging.getLogger("rltrain.workers")
 
 
-def worker_process_main(settings_data: dict[str, Any], name: str) -> None:
-    """Entry point of one worker process."""
+def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = None) -> None:
+    """Entry point of one worker process. ``wakeup`` (a multiprocessing Event) is set when a job is
+    queued, so an idle worker claims it at once instead of at its next poll."""
     # Size the native thread pools (OpenMP, OpenBLAS, MKL) before numpy and torch load them: pools as
     # wide as the machine, in every worker at once, spin against each other and slow training.
     threads = str(settings_data.get("torch_threads", 1))
@@ -29,18 +30,24 @@ def worker_process_main(settings_data: dict[str, Any], name: str) -> None:
     import torch
 
     from rltrain_service.worker.runner import Worker
+    from rltrain_service.worker.warmup import warm_up
 
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
     settings = Settings(**settings_data)
     torch.set_num_threads(settings.torch_threads)
-    # Building the first optimizer imports a large part of torch (about 2 s); pay that before the first
-    # claim rather than inside a job's lease.
-    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
     load_plugins(settings)
     shutdown = threading.Event()
+
+    def request_shutdown(*_: object) -> None:
+        shutdown.set()
+        if wakeup is not None:
+            wakeup.set()  # end an idle wait now
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: shutdown.set())
-    Worker(settings, shutdown).run()
+        signal.signal(sig, request_shutdown)
+    if settings.warm_up:
+        warm_up()
+    Worker(settings, shutdown, wakeup=wakeup).run()
 
 
 class WorkerPool:
@@ -54,12 +61,13 @@ class WorkerPool:
         self._stopping = threading.Event()
         self._supervisor: threading.Thread | None = None
         self._started = 0
+        self.wakeup = self._ctx.Event()  # set by the API when a job is queued
 
     def _spawn(self) -> mp.process.BaseProcess:
         self._started += 1
         name = f"worker-{self._started}"
-        process = self._ctx.Process(target=worker_process_main, args=(self.settings.model_dump(mode="json"), name),
-                                    name=name)
+        args = (self.settings.model_dump(mode="json"), name, self.wakeup)
+        process = self._ctx.Process(target=worker_process_main, args=args, name=name)
         process.start()
         return process
 
@@ -92,6 +100,10 @@ class WorkerPool:
                 log.warning("%s did not stop in time; killing it", process.name)
                 process.kill()
                 process.join(1.0)
+
+    def job_queued(self) -> None:
+        """Wake an idle worker: a job was just queued."""
+        self.wakeup.set()
 
     def wait(self) -> None:
         """Block until stop() is called (from a signal handler)."""

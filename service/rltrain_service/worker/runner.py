@@ -13,6 +13,7 @@ import socket
 import threading
 import time
 import traceback
+from typing import Any
 
 from rltrain_service.agents.trainer import run_training
 from rltrain_service.db.engine import Database
@@ -72,8 +73,10 @@ class Heartbeat(threading.Thread):
 class Worker:
     """Runs jobs one after another until ``shutdown`` is set."""
 
-    def __init__(self, settings: Settings, shutdown: threading.Event | None = None, name: str | None = None):
+    def __init__(self, settings: Settings, shutdown: threading.Event | None = None, name: str | None = None,
+                 wakeup: Any = None):
         self.settings = settings
+        self.wakeup = wakeup  # an Event-like object set when a job is queued, or None: poll only
         self.db = Database(settings.resolved_database_url())
         self.shutdown = shutdown or threading.Event()
         self.worker_id = name or f"{socket.gethostname()}:{os.getpid()}"
@@ -87,9 +90,19 @@ class Worker:
                     log.exception("worker %s: queue poll failed; retrying", self.worker_id)
                     busy = False
                 if not busy:
-                    self.shutdown.wait(self.settings.poll_interval)
+                    self._wait_for_work()
         finally:
             self.db.dispose()
+
+    def _wait_for_work(self) -> None:
+        """Sleep until the next poll, or until the API says a job was queued."""
+        if self.wakeup is None:
+            self.shutdown.wait(self.settings.poll_interval)
+            return
+        # Clearing after waking and before claiming loses no signal: a job queued from here on is
+        # either claimed by the next poll or sets the event again.
+        self.wakeup.wait(self.settings.poll_interval)
+        self.wakeup.clear()
 
     def run_one(self) -> bool:
         """Claim and run one job; return False when the queue was empty."""

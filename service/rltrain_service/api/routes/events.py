@@ -1,7 +1,7 @@
 """``WS /api/v1/jobs/{id}/events?after=SEQ``: the job's event log, replayed then followed live.
 
-Events come from the database (workers are other processes), polled every ``events_poll_interval``.
-Training never waits on a subscriber: workers write events in batches whoever listens, and each
+Events come from the database (workers are other processes); one shared poller (``EventFeed``) says
+when a job has new ones. Training never waits on a subscriber: workers write events in batches whoever listens, and each
 socket reads at its own pace. After the terminal status event the socket closes with code 1000.
 """
 
@@ -14,6 +14,7 @@ from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from pydantic_core import to_jsonable_python
 
+from rltrain_service.api.event_feed import EventFeed
 from rltrain_service.auth import authenticate, bearer_token
 from rltrain_service.db.engine import Database
 from rltrain_service.errors import NotFound, Unauthorized
@@ -47,7 +48,7 @@ def _presented_key(websocket: WebSocket) -> tuple[str | None, str | None]:
 async def job_events(websocket: WebSocket, job_id: str, after: Annotated[int, Query(ge=0, le=2**62)] = 0) -> None:
     db: Database = websocket.app.state.db
     settings = websocket.app.state.settings
-    interval: float = settings.events_poll_interval
+    feed: EventFeed = websocket.app.state.event_feed
     key, subprotocol = _presented_key(websocket)
     # Accept before refusing, so the client reads a close code rather than a bare handshake failure;
     # nothing is sent before the key and the job have been checked.
@@ -89,10 +90,7 @@ async def job_events(websocket: WebSocket, job_id: str, after: Annotated[int, Qu
                     await websocket.close(code=1000)
                     return
             if len(events) < PAGE:
-                try:
-                    await asyncio.wait_for(closed.wait(), timeout=interval)
-                except TimeoutError:
-                    pass
+                await feed.wait_past(job_id, last, closed)
     except (WebSocketDisconnect, RuntimeError):
         return
     finally:

@@ -38,7 +38,9 @@ def create_job(
     job, created = store.create_job(db, spec, resolved, owner=principal.user, idempotency_key=idempotency_key,
                                     max_active=settings.max_active_jobs_per_user)
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
-    if not created:
+    if created:
+        request.app.state.on_job_queued()
+    else:
         response.headers["Idempotent-Replayed"] = "true"
     return job_public(job)
 
@@ -77,9 +79,11 @@ def pause_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
 
 
 @router.post("/{job_id}/resume", status_code=202, response_model=JobPublic)
-def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep, request: Request) -> dict:
     """Put a paused job back in the queue; it continues from its checkpoint."""
-    return job_public(store.resume(db, job_id, principal.user))
+    job = store.resume(db, job_id, principal.user)
+    request.app.state.on_job_queued()
+    return job_public(job)
 
 
 @router.get("/{job_id}/metrics", response_model=MetricsPublic)

@@ -1,0 +1,77 @@
+"""One database poller for every WebSocket subscriber: it wakes a socket when its job has new events.
+
+Workers are other processes (other machines, with PostgreSQL), so the API learns of new events from
+the database. Rather than every socket polling the event table, one task reads ``jobs.last_seq`` for
+the jobs someone is following, every ``interval`` seconds, in one query; a socket whose job moved
+past what it has sent reads its new events. Idle subscribers cost nothing, and a busy job costs one
+read per socket per batch of events, not per tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import select
+
+from rltrain_service.db.engine import Database
+from rltrain_service.db.models import Job
+
+log = logging.getLogger("rltrain.api")
+
+
+class EventFeed:
+    def __init__(self, db: Database, interval: float):
+        self.db = db
+        self.interval = interval
+        self._latest: dict[str, int] = {}  # job id -> last_seq seen by the poller
+        self._waiters: dict[str, set[asyncio.Event]] = {}
+        self._poller: asyncio.Task | None = None
+
+    async def wait_past(self, job_id: str, seq: int, closed: asyncio.Event) -> None:
+        """Return once the job has an event after ``seq``, or ``closed`` is set."""
+        woken = asyncio.Event()
+        waiters = self._waiters.setdefault(job_id, set())
+        waiters.add(woken)
+        self._ensure_poller()
+        try:
+            while self._latest.get(job_id, -1) <= seq and not closed.is_set():
+                woken.clear()
+                tasks = {asyncio.ensure_future(woken.wait()), asyncio.ensure_future(closed.wait())}
+                try:
+                    await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+                finally:
+                    for task in tasks:
+                        task.cancel()
+        finally:
+            waiters.discard(woken)
+            if not waiters:
+                self._waiters.pop(job_id, None)
+                self._latest.pop(job_id, None)
+
+    def _ensure_poller(self) -> None:
+        if self._poller is None or self._poller.done():
+            self._poller = asyncio.create_task(self._poll())
+
+    def _read_last_seqs(self, job_ids: list[str]) -> dict[str, int]:
+        with self.db.read() as session:
+            return dict(session.execute(select(Job.id, Job.last_seq).where(Job.id.in_(job_ids))).all())
+
+    async def _poll(self) -> None:
+        while self._waiters:
+            try:
+                latest = await run_in_threadpool(self._read_last_seqs, list(self._waiters))
+            except Exception:  # a transient database error: the next tick tries again
+                log.exception("event feed: reading jobs.last_seq failed")
+                latest = {}
+            for job_id, seq in latest.items():
+                if seq > self._latest.get(job_id, -1):
+                    self._latest[job_id] = seq
+                    for woken in self._waiters.get(job_id, ()):
+                        woken.set()
+            await asyncio.sleep(self.interval)
+
+    async def close(self) -> None:
+        if self._poller is not None:
+            self._poller.cancel()

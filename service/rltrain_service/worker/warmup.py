@@ -1,0 +1,57 @@
+"""Pay a worker's one-time costs before its first job: lazy imports and torch's first calls.
+
+A fresh process that trains for the first time imports Gymnasium's environment modules, builds
+torch's optimizer machinery and runs each kernel for the first time; together that is a few tenths of
+a second inside the first job's clock. Training every built-in agent for a few hundred steps in
+memory, with hooks that keep nothing, moves that cost to the worker's start.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from rltrain._checkpoint import write_checkpoint
+from rltrain_service.agents.base import TrainingConfig
+from rltrain_service.agents.registry import AGENTS
+from rltrain_service.agents.trainer import run_training
+from rltrain_service.envs.catalog import env_spaces
+from rltrain_service.jobs.spec import resolve_hyperparameters
+
+log = logging.getLogger("rltrain.workers")
+
+# (agent, env, steps): the default agents on the env most jobs use, each past its first update.
+WARM_UP_RUNS = [("ppo", "CartPole-v1", 1200), ("a2c", "CartPole-v1", 200), ("reinforce", "CartPole-v1", 200),
+                ("dqn", "CartPole-v1", 300), ("q_learning", "CartPole-v1", 200)]
+
+
+class _DiscardingHooks:
+    def metric(self, kind, timestep, episode, values):
+        pass
+
+    def checkpoint(self, kind, timestep, episode, eval_return, tensors, metadata):
+        write_checkpoint(tensors, metadata)  # serialised as a job's would be, then dropped
+
+    def progress(self, *args):
+        pass
+
+    def should_stop(self):
+        return False
+
+    def checkpoint_before_stop(self):
+        return False
+
+
+def warm_up() -> float:
+    """Train each of ``WARM_UP_RUNS`` briefly, evaluations and checkpoints included; return the seconds."""
+    started = time.perf_counter()
+    for agent, env, steps in WARM_UP_RUNS:
+        hyperparameters = resolve_hyperparameters(AGENTS[agent], env, {}, env_spaces(env)[0])
+        if agent == "dqn":
+            hyperparameters = {**hyperparameters, "learning_starts": 100, "train_freq": 100, "gradient_steps": 2}
+        config = TrainingConfig(agent, env, {}, hyperparameters, seed=0, total_timesteps=steps,
+                                eval_every_timesteps=steps // 2, eval_episodes=2, checkpoint_every_timesteps=steps // 2)
+        run_training(config, _DiscardingHooks())
+    seconds = time.perf_counter() - started
+    log.info("warm-up took %.2f s", seconds)
+    return seconds

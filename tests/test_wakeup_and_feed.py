@@ -1,0 +1,91 @@
+"""Latency paths: a queued job wakes an idle worker at once, and one shared poller feeds every socket."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+from rltrain_service.api.event_feed import EventFeed
+from rltrain_service.jobs.events import NewEvent, append_events
+from rltrain_service.jobs.status import JobStatus
+from rltrain_service.jobs.store import get_job
+from rltrain_service.worker.runner import Worker
+
+from .factories import add_job
+
+
+def test_an_idle_worker_claims_a_job_when_woken_not_at_its_next_poll(settings, db):
+    slow_poll = settings.model_copy(update={"poll_interval": 60.0, "warm_up": False})
+    wakeup = threading.Event()
+    shutdown = threading.Event()
+    worker = Worker(slow_poll, shutdown, wakeup=wakeup)
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.3)  # the worker has polled the empty queue and sleeps for up to a minute
+        job = add_job(db, total_episodes=5)
+        wakeup.set()
+        deadline = time.monotonic() + 10
+        while get_job(db, job.id).status != JobStatus.SUCCEEDED:
+            assert time.monotonic() < deadline, "the woken worker did not run the job"
+            time.sleep(0.05)
+    finally:
+        shutdown.set()
+        wakeup.set()
+        thread.join(10)
+    assert not thread.is_alive()
+
+
+def test_the_feed_wakes_every_waiter_of_a_job_with_one_query_per_tick(settings, db):
+    job = add_job(db)
+    start_seq = get_job(db, job.id).last_seq
+    feed = EventFeed(db, interval=0.02)
+    queries = []
+    read = feed._read_last_seqs
+    feed._read_last_seqs = lambda ids: queries.append(list(ids)) or read(ids)
+
+    async def scenario():
+        closed = asyncio.Event()
+        waiters = [asyncio.create_task(feed.wait_past(job.id, start_seq, closed)) for _ in range(25)]
+        await asyncio.sleep(0.2)
+        assert not any(w.done() for w in waiters)  # nothing new yet
+        with db.write() as session:
+            append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "hello"})])
+        await asyncio.wait_for(asyncio.gather(*waiters), timeout=2)
+        # A closed socket stops waiting even with no new events.
+        gone = asyncio.Event()
+        lonely = asyncio.create_task(feed.wait_past(job.id, start_seq + 1, gone))
+        await asyncio.sleep(0.05)
+        gone.set()
+        await asyncio.wait_for(lonely, timeout=1)
+        await feed.close()
+
+    asyncio.run(scenario())
+    ticks = len(queries)
+    assert ticks >= 5
+    assert all(ids == [job.id] for ids in queries)  # one query per tick, however many sockets wait
+    assert not feed._waiters  # every waiter unregistered itself
+
+
+def test_feed_survives_a_database_error_and_tries_again(settings, db):
+    job = add_job(db)
+    seen = get_job(db, job.id).last_seq - 1
+    feed = EventFeed(db, interval=0.02)
+    calls = []
+    read = feed._read_last_seqs
+
+    def flaky(ids):
+        calls.append(1)
+        if len(calls) <= 2:
+            raise RuntimeError("database is locked")
+        return read(ids)
+
+    feed._read_last_seqs = flaky
+
+    async def scenario():
+        await asyncio.wait_for(feed.wait_past(job.id, seen, asyncio.Event()), timeout=2)
+        await feed.close()
+
+    asyncio.run(scenario())
+    assert len(calls) >= 3
