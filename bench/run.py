@@ -41,10 +41,31 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--write", default=None, help="also write the report to this file")
     parser.add_argument("--skip-service", action="store_true")
+    parser.add_argument("--service-only", action="store_true", help="only the service-overhead measurement")
+    parser.add_argument("--service-repeats", type=int, default=3, help="runs per seed through the service")
     args = parser.parse_args()
     seeds = list(range(args.seeds))
     A.torch_single_thread()
+    lines = [
+        f"# Benchmarks ({dt.date.today().isoformat()})",
+        "",
+        f"Machine: {machine()}. Command: `python -m bench.run --seeds {args.seeds}"
+        + (f" --service-only --service-repeats {args.service_repeats}" if args.service_only else "") + "`.",
+        "",
+    ]
+    if not args.service_only:
+        lines += agents_report(seeds)
+    if not args.skip_service:
+        lines += service_report(seeds, args.service_repeats)
+    report = "\n".join(lines) + "\n"
+    print(report)
+    if args.write:
+        with open(args.write, "w") as f:
+            f.write(report)
 
+
+def agents_report(seeds: list[int]) -> list[str]:
+    """Ours and SB3 side by side on CartPole, then our other agents; the report's lines."""
     runs: dict[str, list] = {"ours ppo": [], "sb3 ppo": [], "ours dqn": [], "sb3 dqn": []}
     for seed in seeds:  # side by side: each seed runs every contender before the next seed
         runs["ours ppo"].append(A.ours("ppo", seed, 100_000)[0])
@@ -67,10 +88,6 @@ def main() -> None:
                                                     for h in pendulum], grid, binned, flush=True)
 
     lines = [
-        f"# Benchmarks ({dt.date.today().isoformat()})",
-        "",
-        f"Machine: {machine()}. Command: `python -m bench.run --seeds {args.seeds}`.",
-        "",
         "CartPole-v1, time to the first evaluation (20 deterministic episodes, separate env, every 2,500 steps)",
         "with a mean return >= 475. Medians over seeds; training seconds exclude evaluation time, wall seconds",
         "include it. SB3 = Stable-Baselines3 with RL Zoo hyperparameters, run in the same process, seed by seed.",
@@ -103,32 +120,40 @@ def main() -> None:
         f"training returns >= 475, per seed: {', '.join(str(b[0]) for b in binned)}; best 100-episode mean "
         f"{', '.join(fmt(b[1]) for b in binned)}.",
     ]
-    if not args.skip_service:
-        service, local = [], []
-        for seed in seeds:  # alternating, so drifts in the machine's speed hit both sides alike
-            service.append(S.through_service(seed))
-            local.append(S.in_process(seed))
-            print(f"service seed {seed}: {service[-1][0]:.2f} s vs in-process {local[-1]:.2f} s", flush=True)
-        ratios = [s[0] / x for s, x in zip(service, local, strict=True)]
-        cpu = {name: statistics.median(s[2][name] for s in service) for name in service[0][2]}
-        lines += [
-            "",
-            f"Through the service (`rltrain serve --workers 1`, submit -> terminal event, {S.SUBSCRIBERS} WebSocket",
-            "subscribers attached) against the same PPO job in-process, wall seconds per seed, run alternately:",
-            "",
-            f"- service: {', '.join(fmt(s[0], 2) for s in service)}; "
-            f"in-process: {', '.join(fmt(x, 2) for x in local)}.",
-            f"- ratio per seed: {', '.join(fmt(r, 3) for r in ratios)}; median {fmt(statistics.median(ratios), 3)}; "
-            f"sum of service seconds / sum of in-process seconds "
-            f"{fmt(sum(s[0] for s in service) / sum(local), 3)}.",
-            f"- every subscriber saw at least {min(s[1] for s in service)} events; CPU seconds per job (median): "
-            + ", ".join(f"{name} {fmt(value, 2)}" for name, value in cpu.items()) + ".",
-        ]
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.write:
-        with open(args.write, "w") as f:
-            f.write(report)
+    return lines
+
+
+def service_report(seeds: list[int], repeats: int) -> list[str]:
+    """The same PPO job through a running service and in-process; the report's lines."""
+    lines: list[str] = []
+    service, local = [], []
+    with S.running_service() as url:
+        # One running service, jobs one after another; each service run alternates with the same job
+        # in-process, so drifts in the machine's speed hit both sides alike.
+        for rep in range(repeats):
+            for seed in seeds:
+                service.append(S.through_service(url, seed))
+                local.append(S.in_process(seed))
+                print(f"service seed {seed} ({rep + 1}/{repeats}): {service[-1][0]:.2f} s vs "
+                      f"in-process {local[-1]:.2f} s", flush=True)
+    ratios = [s[0] / x for s, x in zip(service, local, strict=True)]
+    cpu = {name: statistics.median(s[2][name] for s in service) for name in service[0][2]}
+    lines += [
+        "",
+        f"Through the service (`rltrain serve --workers 1`, submit -> terminal event, {S.SUBSCRIBERS} WebSocket",
+        "subscribers attached) against the same PPO job in-process (evaluations included on both sides),",
+        f"wall seconds, seeds {seeds[0]}-{seeds[-1]} {repeats} times over, service and in-process"
+        " alternating:",
+        "",
+        f"- service: {', '.join(fmt(s[0], 2) for s in service)}; "
+        f"in-process: {', '.join(fmt(x, 2) for x in local)}.",
+        f"- ratio per run: {', '.join(fmt(r, 3) for r in ratios)}; median {fmt(statistics.median(ratios), 3)}; "
+        f"sum of service seconds / sum of in-process seconds "
+        f"{fmt(sum(s[0] for s in service) / sum(local), 3)}.",
+        f"- every subscriber saw at least {min(s[1] for s in service)} events; CPU seconds per job (median): "
+        + ", ".join(f"{name} {fmt(value, 2)}" for name, value in cpu.items()) + ".",
+    ]
+    return lines
 
 
 if __name__ == "__main__":

@@ -12,6 +12,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import httpx
 from websockets.sync.client import connect
@@ -47,15 +49,15 @@ def _children(pid: int) -> list[int]:
         return []
 
 
-def through_service(seed: int, budget: int = 100_000) -> tuple[float, int, dict[str, float]]:
-    """Seconds from submit to the terminal status event, how many events each subscriber saw, and
-    the CPU seconds the API process, the workers and this process's subscribers spent meanwhile."""
+@contextmanager
+def running_service(workers: int = 1) -> Iterator[str]:
+    """``rltrain serve`` on a fresh SQLite file and a free port, with its worker warm; yields its URL."""
     data_dir = tempfile.mkdtemp(prefix="rltrain-bench-")
     port = _free_port()
-    env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_POLL_INTERVAL": "0.05", "RLTRAIN_API_KEY": KEY}
+    env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_API_KEY": KEY}
     env.pop("RLTRAIN_DATABASE_URL", None)
-    proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers", "1"],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers",
+                             str(workers)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -67,42 +69,63 @@ def through_service(seed: int, budget: int = 100_000) -> tuple[float, int, dict[
                 if time.monotonic() > deadline:
                     raise
             time.sleep(0.1)
-        # A one-episode job first, so the clock starts once the worker has started up and claimed work.
+        # A one-episode job first, so measurements start once the worker has started up and claimed work.
         first = httpx.post(f"{url}/api/v1/jobs", headers=AUTH, json={
             "agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 1, "seed": 0}).json()["id"]
         while httpx.get(f"{url}/api/v1/jobs/{first}", headers=AUTH).json()["status"] != "succeeded":
             if time.monotonic() > deadline:
                 raise TimeoutError("the worker did not finish the warm-up job within 60 s")
             time.sleep(0.1)
-        counts = [0] * SUBSCRIBERS
-        processes = {"api": [proc.pid], "workers": _children(proc.pid)}
-        cpu_before = {name: sum(_cpu_seconds(p) for p in pids) for name, pids in processes.items()}
-        own_before = time.process_time()
-        spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
-                "eval": {"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, "stop_on_eval_return": 475.0}
-        started = time.perf_counter()
-        response = httpx.post(f"{url}/api/v1/jobs", json=spec, headers=AUTH)
-        response.raise_for_status()
-        job_id = response.json()["id"]
-
-        def subscribe(i: int) -> None:
-            with connect(f"ws://127.0.0.1:{port}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH) as ws:
-                for message in ws:
-                    counts[i] += 1
-                    json.loads(message)
-
-        threads = [threading.Thread(target=subscribe, args=(i,)) for i in range(SUBSCRIBERS)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(600)
-        elapsed = time.perf_counter() - started
-        cpu = {name: sum(_cpu_seconds(p) for p in pids) - cpu_before[name] for name, pids in processes.items()}
-        cpu["subscribers"] = time.process_time() - own_before
-        return elapsed, min(counts) if counts else 0, cpu
+        url_pids[url] = (proc.pid, _children(proc.pid))
+        yield url
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)
+        url_pids.pop(url, None)
+        client = _clients.pop(url, None)
+        if client is not None:
+            client.close()
+
+
+url_pids: dict[str, tuple[int, list[int]]] = {}
+# Building an httpx client costs ~25 ms (its TLS context), which would land on the service's clock.
+_clients: dict[str, httpx.Client] = {}
+
+
+def through_service(url: str, seed: int, budget: int = 100_000) -> tuple[float, int, dict[str, float]]:
+    """Seconds from submit to the terminal status event at every subscriber, how many events each saw,
+    and the CPU seconds the API process, the worker and this process's subscribers spent meanwhile."""
+    api_pid, worker_pids = url_pids[url]
+    processes = {"api": [api_pid], "workers": worker_pids}
+    ws_url = url.replace("http://", "ws://")
+    counts = [0] * SUBSCRIBERS
+    cpu_before = {name: sum(_cpu_seconds(p) for p in pids) for name, pids in processes.items()}
+    own_before = time.process_time()
+    spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
+            "eval": {"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, "stop_on_eval_return": 475.0}
+    if url not in _clients:  # as the SDK does: one client, kept open
+        _clients[url] = httpx.Client(headers=AUTH)
+    http = _clients[url]
+    started = time.perf_counter()
+    response = http.post(f"{url}/api/v1/jobs", json=spec)
+    response.raise_for_status()
+    job_id = response.json()["id"]
+
+    def subscribe(i: int) -> None:
+        with connect(f"{ws_url}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH) as ws:
+            for message in ws:
+                counts[i] += 1
+                json.loads(message)
+
+    threads = [threading.Thread(target=subscribe, args=(i,)) for i in range(SUBSCRIBERS)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(600)
+    elapsed = time.perf_counter() - started
+    cpu = {name: sum(_cpu_seconds(p) for p in pids) - cpu_before[name] for name, pids in processes.items()}
+    cpu["subscribers"] = time.process_time() - own_before
+    return elapsed, min(counts) if counts else 0, cpu
 
 
 def in_process(seed: int, budget: int = 100_000) -> float:

@@ -28,7 +28,7 @@ class Settings(BaseSettings):
     max_attempts: int = Field(3, ge=1, description="Claims a job gets before it fails with worker_lost.")
     metrics_flush_interval: float = Field(0.5, gt=0, description="Seconds between batched metric writes.")
     events_poll_interval: float = Field(
-        0.05, gt=0, description="Seconds between the API's checks for new events of the jobs being followed."
+        0.02, gt=0, description="Seconds between the API's checks for new events of the jobs being followed."
     )
     torch_threads: int = Field(1, ge=1, le=256, description="Torch intra-op threads per worker process.")
     warm_up: bool = Field(True, description="Workers train each agent briefly at start, so first jobs run at speed.")

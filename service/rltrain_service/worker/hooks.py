@@ -36,6 +36,8 @@ class JobHooks:
         self._recent: list[float] = []
         self._last_flush = time.monotonic()
         self._rate_mark = (time.monotonic(), 0)
+        # The newest "best" checkpoint not yet written, with the events that came before it.
+        self._best: tuple[dict[str, Any], list[NewEvent]] | None = None
 
     def metric(self, kind: str, timestep: int, episode: int, values: dict[str, float]) -> None:
         self.pending.append(NewEvent("metric", {"values": values}, kind=kind, timestep=timestep, episode=episode))
@@ -69,6 +71,7 @@ class JobHooks:
         return self.stop_reason in ("shutdown", "pause")
 
     def flush(self) -> None:
+        self._write_best()
         now = time.monotonic()
         mark_time, mark_steps = self._rate_mark
         if now - mark_time >= 0.5 or (self.steps_per_second is None and now > mark_time):
@@ -81,12 +84,30 @@ class JobHooks:
 
     def checkpoint(self, kind: str, timestep: int, episode: int, eval_return: float | None,
                    tensors: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
-        payload = write_checkpoint(tensors, metadata)
-        save_checkpoint(self.db, self.claim, kind=kind, timestep=timestep, episode=episode,
-                        eval_return=eval_return, payload=payload, keep_last=self.keep_last,
-                        pending=self.pending)
+        """Store a checkpoint. A ``best`` one waits for the next flush, like the metrics: a run that keeps
+        improving makes one every evaluation, and only the newest of them is kept anyway."""
+        checkpoint = {"kind": kind, "timestep": timestep, "episode": episode, "eval_return": eval_return,
+                      "payload": write_checkpoint(tensors, metadata)}  # serialised now: tensors may be views
+        if kind == "best":
+            earlier = self._best[1] if self._best is not None else []  # a superseded best keeps its events
+            self._best = (checkpoint, earlier + self.pending)
+            self.pending = []
+            return
+        self._write_best()
+        self._save(checkpoint, self.pending)
         self.pending = []
 
+    def _write_best(self) -> None:
+        if self._best is not None:
+            checkpoint, events = self._best
+            self._best = None
+            self._save(checkpoint, events)
+
+    def _save(self, checkpoint: dict[str, Any], pending: list[NewEvent]) -> None:
+        save_checkpoint(self.db, self.claim, keep_last=self.keep_last, pending=pending, **checkpoint)
+
     def take_pending(self) -> list[NewEvent]:
+        """The events not yet written, for the transaction that ends the job (a waiting best goes first)."""
+        self._write_best()
         pending, self.pending = self.pending, []
         return pending
