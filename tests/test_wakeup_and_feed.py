@@ -6,7 +6,9 @@ import asyncio
 import threading
 import time
 
-from rltrain_service.api.event_feed import EventFeed
+import pytest
+
+from rltrain_service.api.event_feed import EncodedEvent, EventFeed
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import get_job
@@ -89,3 +91,24 @@ def test_feed_survives_a_database_error_and_tries_again(settings, db):
 
     asyncio.run(scenario())
     assert len(calls) >= 3
+
+
+def test_sockets_at_the_same_position_share_one_read_and_a_failed_read_is_not_shared(db):
+    feed = EventFeed(db, interval=0.02)
+    reads = []
+
+    async def fetch():
+        reads.append(1)
+        await asyncio.sleep(0.01)
+        if len(reads) == 2:
+            raise RuntimeError("database is locked")
+        return [EncodedEvent(len(reads), False, "{}")]
+
+    async def scenario():
+        pages = await asyncio.gather(*(feed.page("job", 7, fetch) for _ in range(10)))
+        assert len(reads) == 1 and all(p == pages[0] for p in pages)
+        with pytest.raises(RuntimeError):
+            await feed.page("job", 9, fetch)
+        assert (await feed.page("job", 9, fetch))[0].seq == 3  # read again, not the cached failure
+
+    asyncio.run(scenario())

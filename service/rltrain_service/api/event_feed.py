@@ -1,16 +1,22 @@
-"""One database poller for every WebSocket subscriber: it wakes a socket when its job has new events.
+"""One database poller for every WebSocket subscriber: it wakes a socket when its job has new events,
+and sockets of one job at the same position share one read of the new events.
 
 Workers are other processes (other machines, with PostgreSQL), so the API learns of new events from
 the database. Rather than every socket polling the event table, one task reads ``jobs.last_seq`` for
 the jobs someone is following, every ``interval`` seconds, in one query; a socket whose job moved
-past what it has sent reads its new events. Idle subscribers cost nothing, and a busy job costs one
-read per socket per batch of events, not per tick.
+past what it has sent asks ``page`` for its new events. Sockets that follow a job live sit at the
+same ``seq``, so they get one shared read, each event already encoded as JSON text. Events are
+append-only, so a page cached for ``after`` is always a correct prefix of what follows ``after``; a
+socket that needs more finds the job still ahead and asks again from its new position.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+from collections import OrderedDict
+from collections.abc import Awaitable, Callable
+from typing import NamedTuple
 
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
@@ -20,6 +26,16 @@ from rltrain_service.db.models import Job
 
 log = logging.getLogger("rltrain.api")
 
+PAGES_PER_JOB = 8  # cached reads per followed job (each up to one page of events)
+
+
+class EncodedEvent(NamedTuple):
+    seq: int
+    terminal: bool  # the job's terminal status event: the stream ends after it
+    text: str  # the WebSocket message
+
+
+
 
 class EventFeed:
     def __init__(self, db: Database, interval: float):
@@ -28,6 +44,24 @@ class EventFeed:
         self._latest: dict[str, int] = {}  # job id -> last_seq seen by the poller
         self._waiters: dict[str, set[asyncio.Event]] = {}
         self._poller: asyncio.Task | None = None
+        self._pages: dict[str, OrderedDict[int, asyncio.Future]] = {}
+
+    async def page(self, job_id: str, after: int,
+                   fetch: Callable[[], Awaitable[list[EncodedEvent]]]) -> list[EncodedEvent]:
+        """The job's events after ``after``: ``fetch()``'s result, shared with every socket that asks for
+        the same position while it is cached."""
+        pages = self._pages.setdefault(job_id, OrderedDict())
+        shared = pages.get(after)
+        if shared is None:
+            shared = pages[after] = asyncio.ensure_future(fetch())
+            while len(pages) > PAGES_PER_JOB:
+                pages.popitem(last=False)
+        try:
+            return await asyncio.shield(shared)
+        except Exception:
+            if pages.get(after) is shared:
+                del pages[after]  # a failed read is not shared with later askers
+            raise
 
     async def wait_past(self, job_id: str, seq: int, closed: asyncio.Event) -> None:
         """Return once the job has an event after ``seq``, or ``closed`` is set."""
@@ -49,6 +83,7 @@ class EventFeed:
             if not waiters:
                 self._waiters.pop(job_id, None)
                 self._latest.pop(job_id, None)
+                self._pages.pop(job_id, None)
 
     def _ensure_poller(self) -> None:
         if self._poller is None or self._poller.done():

@@ -8,13 +8,14 @@ socket reads at its own pace. After the terminal status event the socket closes 
 from __future__ import annotations
 
 import asyncio
+import json
 from typing import Annotated
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from pydantic_core import to_jsonable_python
 
-from rltrain_service.api.event_feed import EventFeed
+from rltrain_service.api.event_feed import EncodedEvent, EventFeed
 from rltrain_service.auth import authenticate, bearer_token
 from rltrain_service.db.engine import Database
 from rltrain_service.errors import NotFound, Unauthorized
@@ -32,6 +33,11 @@ BEARER_SUBPROTOCOL = "rltrain.bearer"
 
 def _is_terminal_status(event: dict) -> bool:
     return event["type"] == "status" and JobStatus(event["data"]["status"]).is_terminal()
+
+
+def _encode(event: dict) -> EncodedEvent:
+    text = json.dumps(to_jsonable_python(event), separators=(",", ":"), ensure_ascii=False)
+    return EncodedEvent(event["seq"], _is_terminal_status(event), text)
 
 
 def _presented_key(websocket: WebSocket) -> tuple[str | None, str | None]:
@@ -76,17 +82,18 @@ async def job_events(websocket: WebSocket, job_id: str, after: Annotated[int, Qu
     watcher = asyncio.create_task(watch_for_disconnect())
     last = max(after, 0)
 
-    def fetch(since: int) -> list[dict]:
+    def fetch(since: int) -> list[EncodedEvent]:
         with db.read() as session:
-            return [event_public(e) for e in events_after(session, job_id, since, PAGE)]
+            return [_encode(event_public(e)) for e in events_after(session, job_id, since, PAGE)]
 
     try:
         while not closed.is_set():
-            events = await run_in_threadpool(fetch, last)
+            # Sockets of one job at the same position share one read and one encoding of each event.
+            events = await feed.page(job_id, last, lambda since=last: run_in_threadpool(fetch, since))
             for event in events:
-                await websocket.send_json(to_jsonable_python(event))
-                last = event["seq"]
-                if _is_terminal_status(event):
+                await websocket.send_text(event.text)
+                last = event.seq
+                if event.terminal:
                     await websocket.close(code=1000)
                     return
             if len(events) < PAGE:
