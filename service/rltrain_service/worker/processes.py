@@ -6,6 +6,7 @@ finds jobs only through the database.
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing as mp
 import os
@@ -47,6 +48,12 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
         signal.signal(sig, request_shutdown)
     if settings.warm_up:
         warm_up()
+    # Everything alive now (torch, Gymnasium, SQLAlchemy, the warm-up's leftovers) lives as long as the
+    # process: move it out of the cyclic collector's view, so that the full collections a job's
+    # allocations trigger scan only the job's objects. Measured: the same PPO job ran ~10% slower
+    # under Worker.run_one than under run_training until this (docs/benchmarks.md).
+    gc.collect()
+    gc.freeze()
     Worker(settings, shutdown, wakeup=wakeup).run()
 
 
