@@ -79,19 +79,21 @@ def assert_clean_stream(db, job_id):
 
 
 def test_kill_9_the_worker_ten_times_and_the_job_still_succeeds(server, db):
-    job_id = submit(server, total_timesteps=60_000, **DQN)
+    # A budget the ten attempts cannot finish: each runs at most ~1,000 steps plus half a second.
+    job_id = submit(server, total_timesteps=100_000, **DQN)
     rng = random.Random(0)
     reached = 0
     for kill in range(10):
         # each attempt gets past one more checkpoint, then dies at a random moment after that
         wait_until(lambda k=kill, r0=reached: (r := job_row(db, job_id)).status == "running"
                    and r.attempts == k + 1 and r.progress_timesteps >= r0 + 1000 and r)
-        time.sleep(rng.uniform(0.0, 1.0))
+        time.sleep(rng.uniform(0.0, 0.5))
         row = job_row(db, job_id)
+        assert row.status == "running" and row.attempts == kill + 1, (row.status, row.attempts)
         reached = row.progress_timesteps
         os.kill(worker_pid(row), signal.SIGKILL)
     done = wait_until(lambda: (r := job_row(db, job_id)).status == "succeeded" and r, timeout=240)
-    assert done.attempts == 11 and done.progress_timesteps >= 60_000
+    assert done.attempts == 11 and done.progress_timesteps >= 100_000
     stream = assert_clean_stream(db, job_id)
     resumed = [int(e.data["message"].rsplit(" ", 1)[1]) for e in stream
                if e.type == "log" and "resumes from checkpoint" in e.data["message"]]
