@@ -105,10 +105,16 @@ def test_sockets_at_the_same_position_share_one_read_and_a_failed_read_is_not_sh
         return [EncodedEvent(len(reads), False, "{}")]
 
     async def scenario():
+        feed.join("job")
+        feed.join("job")
         pages = await asyncio.gather(*(feed.page("job", 7, fetch) for _ in range(10)))
         assert len(reads) == 1 and all(p == pages[0] for p in pages)
         with pytest.raises(RuntimeError):
             await feed.page("job", 9, fetch)
         assert (await feed.page("job", 9, fetch))[0].seq == 3  # read again, not the cached failure
+        feed.leave("job")
+        assert "job" in feed._pages  # one socket still follows the job
+        feed.leave("job")
+        assert not feed._pages  # the last one took the job's cached pages with it
 
     asyncio.run(scenario())

@@ -35,9 +35,10 @@ class EncodedEvent(NamedTuple):
     text: str  # the WebSocket message
 
 
-
-
 class EventFeed:
+    """Shared by every events socket of one API process; sockets ``join`` a job, read ``page``s and
+    ``wait_past`` what they have sent, and ``leave``."""
+
     def __init__(self, db: Database, interval: float):
         self.db = db
         self.interval = interval
@@ -45,6 +46,18 @@ class EventFeed:
         self._waiters: dict[str, set[asyncio.Event]] = {}
         self._poller: asyncio.Task | None = None
         self._pages: dict[str, OrderedDict[int, asyncio.Future]] = {}
+        self._followers: dict[str, int] = {}  # open sockets per job; its cached pages go with the last
+
+    def join(self, job_id: str) -> None:
+        self._followers[job_id] = self._followers.get(job_id, 0) + 1
+
+    def leave(self, job_id: str) -> None:
+        left = self._followers.get(job_id, 1) - 1
+        if left > 0:
+            self._followers[job_id] = left
+        else:
+            self._followers.pop(job_id, None)
+            self._pages.pop(job_id, None)
 
     async def page(self, job_id: str, after: int,
                    fetch: Callable[[], Awaitable[list[EncodedEvent]]]) -> list[EncodedEvent]:
@@ -83,7 +96,6 @@ class EventFeed:
             if not waiters:
                 self._waiters.pop(job_id, None)
                 self._latest.pop(job_id, None)
-                self._pages.pop(job_id, None)
 
     def _ensure_poller(self) -> None:
         if self._poller is None or self._poller.done():

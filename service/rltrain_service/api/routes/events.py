@@ -80,6 +80,7 @@ async def job_events(websocket: WebSocket, job_id: str, after: Annotated[int, Qu
             closed.set()
 
     watcher = asyncio.create_task(watch_for_disconnect())
+    feed.join(job_id)
     last = max(after, 0)
 
     def fetch(since: int) -> list[EncodedEvent]:
@@ -102,3 +103,4 @@ async def job_events(websocket: WebSocket, job_id: str, after: Annotated[int, Qu
         return
     finally:
         watcher.cancel()
+        feed.leave(job_id)
