@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from bench.common import Run, SolveClock
-from rltrain_service.agents.base import TrainingConfig
+from rltrain_service.agents.base import NullHooks, TrainingConfig
 from rltrain_service.agents.registry import AGENTS
 from rltrain_service.agents.trainer import run_training
 from rltrain_service.envs.catalog import env_spaces
@@ -24,7 +24,7 @@ EVAL_EVERY = 2500
 EVAL_EPISODES = 20
 
 
-class _Hooks:
+class _Hooks(NullHooks):
     def __init__(self, clock: SolveClock):
         self.clock = clock
         self.returns: list[float] = []
@@ -36,18 +36,6 @@ class _Hooks:
             self.episodes_at_eval.append((episode, values["eval_return_mean"]))
         elif kind == "episode":
             self.returns.append(values["return"])
-
-    def checkpoint(self, *args):
-        pass
-
-    def progress(self, *args):
-        pass
-
-    def should_stop(self):
-        return False
-
-    def checkpoint_before_stop(self):
-        return False
 
 
 def ours(agent: str, seed: int, budget: int, env: str = "CartPole-v1", stop: float | None = 475.0,

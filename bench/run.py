@@ -127,12 +127,12 @@ def service_report(seeds: list[int], repeats: int) -> list[str]:
     """The same PPO job through a running service and in-process; the report's lines."""
     lines: list[str] = []
     service, local = [], []
-    with S.running_service() as url:
+    with S.running_service() as running:
         # One running service, jobs one after another; each service run alternates with the same job
         # in-process, so drifts in the machine's speed hit both sides alike.
         for rep in range(repeats):
             for seed in seeds:
-                service.append(S.through_service(url, seed))
+                service.append(S.through_service(running, seed))
                 local.append(S.in_process(seed))
                 print(f"service seed {seed} ({rep + 1}/{repeats}): {service[-1][0]:.2f} s vs "
                       f"in-process {local[-1]:.2f} s", flush=True)

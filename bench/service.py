@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import httpx
 from websockets.sync.client import connect
@@ -49,9 +50,19 @@ def _children(pid: int) -> list[int]:
         return []
 
 
+@dataclass
+class RunningService:
+    url: str
+    api_pid: int
+    worker_pids: list[int]
+    # One client kept open, as the SDK does: building one costs ~25 ms (its TLS context), which would
+    # land on the service's clock.
+    http: httpx.Client
+
+
 @contextmanager
-def running_service(workers: int = 1) -> Iterator[str]:
-    """``rltrain serve`` on a fresh SQLite file and a free port, with its worker warm; yields its URL."""
+def running_service(workers: int = 1) -> Iterator[RunningService]:
+    """``rltrain serve`` on a fresh SQLite file and a free port, with its worker warm."""
     data_dir = tempfile.mkdtemp(prefix="rltrain-bench-")
     port = _free_port()
     env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_API_KEY": KEY}
@@ -59,55 +70,44 @@ def running_service(workers: int = 1) -> Iterator[str]:
     proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers",
                              str(workers)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
+    http = httpx.Client(base_url=url, headers=AUTH)
     try:
         deadline = time.monotonic() + 60
         while True:
             try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                if http.get("/healthz", timeout=1).status_code == 200:
                     break
             except httpx.TransportError:
                 if time.monotonic() > deadline:
                     raise
             time.sleep(0.1)
         # A one-episode job first, so measurements start once the worker has started up and claimed work.
-        first = httpx.post(f"{url}/api/v1/jobs", headers=AUTH, json={
+        first = http.post("/api/v1/jobs", json={
             "agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 1, "seed": 0}).json()["id"]
-        while httpx.get(f"{url}/api/v1/jobs/{first}", headers=AUTH).json()["status"] != "succeeded":
+        while http.get(f"/api/v1/jobs/{first}").json()["status"] != "succeeded":
             if time.monotonic() > deadline:
                 raise TimeoutError("the worker did not finish the warm-up job within 60 s")
             time.sleep(0.1)
-        url_pids[url] = (proc.pid, _children(proc.pid))
-        yield url
+        yield RunningService(url, proc.pid, _children(proc.pid), http)
     finally:
+        http.close()
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)
-        url_pids.pop(url, None)
-        client = _clients.pop(url, None)
-        if client is not None:
-            client.close()
 
 
-url_pids: dict[str, tuple[int, list[int]]] = {}
-# Building an httpx client costs ~25 ms (its TLS context), which would land on the service's clock.
-_clients: dict[str, httpx.Client] = {}
-
-
-def through_service(url: str, seed: int, budget: int = 100_000) -> tuple[float, int, dict[str, float]]:
+def through_service(service: RunningService, seed: int,
+                    budget: int = 100_000) -> tuple[float, int, dict[str, float]]:
     """Seconds from submit to the terminal status event at every subscriber, how many events each saw,
     and the CPU seconds the API process, the worker and this process's subscribers spent meanwhile."""
-    api_pid, worker_pids = url_pids[url]
-    processes = {"api": [api_pid], "workers": worker_pids}
-    ws_url = url.replace("http://", "ws://")
+    processes = {"api": [service.api_pid], "workers": service.worker_pids}
+    ws_url = service.url.replace("http://", "ws://")
     counts = [0] * SUBSCRIBERS
     cpu_before = {name: sum(_cpu_seconds(p) for p in pids) for name, pids in processes.items()}
     own_before = time.process_time()
     spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
             "eval": {"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, "stop_on_eval_return": 475.0}
-    if url not in _clients:  # as the SDK does: one client, kept open
-        _clients[url] = httpx.Client(headers=AUTH)
-    http = _clients[url]
     started = time.perf_counter()
-    response = http.post(f"{url}/api/v1/jobs", json=spec)
+    response = service.http.post("/api/v1/jobs", json=spec)
     response.raise_for_status()
     job_id = response.json()["id"]
 

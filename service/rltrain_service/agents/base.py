@@ -56,6 +56,26 @@ class TrainingHooks(Protocol):
         ...
 
 
+class NullHooks:
+    """Hooks that keep nothing and never stop a run: a base for in-memory runs (warm-up, benchmarks)."""
+
+    def metric(self, kind: str, timestep: int, episode: int, values: dict[str, float]) -> None:
+        pass
+
+    def checkpoint(self, kind: str, timestep: int, episode: int, eval_return: float | None,
+                   tensors: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
+        pass
+
+    def progress(self, timestep: int, episode: int) -> None:
+        pass
+
+    def should_stop(self) -> bool:
+        return False
+
+    def checkpoint_before_stop(self) -> bool:
+        return False
+
+
 @dataclass
 class TrainingResult:
     timesteps: int

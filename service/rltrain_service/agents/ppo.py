@@ -49,8 +49,8 @@ class PPO(ActorCriticAgent):
     env_defaults = {
         # The RL Zoo's CartPole settings (gamma 0.98, GAE lambda 0.8, minibatches of 256, linear decay of
         # the step size and the clip range) with four times the environments, 32x32 networks, a step size
-        # of 2e-3 and 8 epochs: as sample-efficient, at several times the steps per second on a CPU
-        # (docs/benchmarks.md).
+        # of 2e-3 and 8 epochs: about twice SB3's env steps to solve, at an eighth of the cost per step
+        # on a CPU (docs/benchmarks.md).
         "CartPole-v1": {"n_envs": 32, "n_steps": 16, "batch_size": 256, "n_epochs": 8, "learning_rate": 2e-3,
                         "hidden_sizes": [32, 32]},
         "Pendulum-v1": {

@@ -12,7 +12,7 @@ import logging
 import time
 
 from rltrain._checkpoint import write_checkpoint
-from rltrain_service.agents.base import TrainingConfig
+from rltrain_service.agents.base import NullHooks, TrainingConfig
 from rltrain_service.agents.registry import AGENTS
 from rltrain_service.agents.trainer import run_training
 from rltrain_service.envs.catalog import env_spaces
@@ -25,21 +25,9 @@ WARM_UP_RUNS = [("ppo", "CartPole-v1", 1200), ("a2c", "CartPole-v1", 200), ("rei
                 ("dqn", "CartPole-v1", 300), ("q_learning", "CartPole-v1", 200)]
 
 
-class _DiscardingHooks:
-    def metric(self, kind, timestep, episode, values):
-        pass
-
+class _DiscardingHooks(NullHooks):
     def checkpoint(self, kind, timestep, episode, eval_return, tensors, metadata):
         write_checkpoint(tensors, metadata)  # serialised as a job's would be, then dropped
-
-    def progress(self, *args):
-        pass
-
-    def should_stop(self):
-        return False
-
-    def checkpoint_before_stop(self):
-        return False
 
 
 def warm_up() -> float:

@@ -1,8 +1,9 @@
 """``WS /api/v1/jobs/{id}/events?after=SEQ``: the job's event log, replayed then followed live.
 
 Events come from the database (workers are other processes); one shared poller (``EventFeed``) says
-when a job has new ones. Training never waits on a subscriber: workers write events in batches whoever listens, and each
-socket reads at its own pace. After the terminal status event the socket closes with code 1000.
+when a job has new ones. Training never waits on a subscriber: workers write events in batches whoever
+listens, and each socket reads at its own pace. After the terminal status event the socket closes with
+code 1000.
 """
 
 from __future__ import annotations
