@@ -118,3 +118,24 @@ def test_sockets_at_the_same_position_share_one_read_and_a_failed_read_is_not_sh
         assert not feed._pages  # the last one took the job's cached pages with it
 
     asyncio.run(scenario())
+
+
+def test_an_empty_page_is_not_served_again_once_the_job_moves_on(db):
+    feed = EventFeed(db, interval=0.02)
+    stored: list[EncodedEvent] = []
+    reads = []
+
+    async def fetch():
+        reads.append(1)
+        return list(stored)
+
+    async def scenario():
+        feed.join("job")
+        assert await feed.page("job", 4, fetch) == []  # a socket at the tail: nothing new yet
+        stored.append(EncodedEvent(5, False, "{}"))
+        assert [e.seq for e in await feed.page("job", 4, fetch)] == [5]  # read again, not the empty answer
+        assert [e.seq for e in await feed.page("job", 4, fetch)] == [5]  # a non-empty page is shared
+        feed.leave("job")
+
+    asyncio.run(scenario())
+    assert len(reads) == 2

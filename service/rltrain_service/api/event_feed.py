@@ -7,7 +7,8 @@ the jobs someone is following, every ``interval`` seconds, in one query; a socke
 past what it has sent asks ``page`` for its new events. Sockets that follow a job live sit at the
 same ``seq``, so they get one shared read, each event already encoded as JSON text. Events are
 append-only, so a page cached for ``after`` is always a correct prefix of what follows ``after``; a
-socket that needs more finds the job still ahead and asks again from its new position.
+socket that needs more finds the job still ahead and asks again from its new position. An empty page
+is the one answer that is not kept: it would be a prefix of everything, and lead nowhere.
 """
 
 from __future__ import annotations
@@ -70,11 +71,16 @@ class EventFeed:
             while len(pages) > PAGES_PER_JOB:
                 pages.popitem(last=False)
         try:
-            return await asyncio.shield(shared)
+            events = await asyncio.shield(shared)
         except Exception:
             if pages.get(after) is shared:
                 del pages[after]  # a failed read is not shared with later askers
             raise
+        if not events and pages.get(after) is shared:
+            # Nothing after ``after`` yet. Kept, this answer would be served again once the job moves on,
+            # and the socket would spin between an empty page and a feed that says there is more.
+            del pages[after]
+        return events
 
     async def wait_past(self, job_id: str, seq: int, closed: asyncio.Event) -> None:
         """Return once the job has an event after ``seq``, or ``closed`` is set."""
