@@ -200,3 +200,23 @@ def test_serve_wakes_its_worker_when_a_job_is_queued(tmp_path):
             assert time.monotonic() - started < 5.0
     finally:
         running.stop()
+
+
+def test_serve_streams_a_local_workers_events_without_waiting_for_its_poll(tmp_path):
+    # With a 30 s events poll, only the workers' commit signal can deliver these within seconds.
+    running = start_server(tmp_path, workers=1, RLTRAIN_EVENTS_POLL_INTERVAL="30")
+    try:
+        with Client(running.url, api_key=OPERATOR_KEY) as c:
+            warm = c.wait(c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=1, seed=0).id, timeout=90)
+            assert warm.status == "succeeded"  # the worker is up: what follows is the stream's own latency
+            job = c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=20, seed=0)
+            url = f"ws://127.0.0.1:{running.port}/api/v1/jobs/{job.id}/events?after=0"
+            started = time.monotonic()
+            with connect(url, additional_headers=AUTH) as ws:
+                # Events are sent uncompressed unless RLTRAIN_WS_COMPRESSION asks for permessage-deflate.
+                assert "permessage-deflate" not in (ws.response.headers.get("Sec-WebSocket-Extensions") or "")
+                events = [json.loads(m) for m in ws]
+            assert events[-1]["type"] == "status" and events[-1]["data"]["status"] == "succeeded"
+            assert time.monotonic() - started < 10
+    finally:
+        running.stop()

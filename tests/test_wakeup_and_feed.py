@@ -1,14 +1,20 @@
-"""Latency paths: a queued job wakes an idle worker at once, and one shared poller feeds every socket."""
+"""Latency paths: a queued job wakes an idle worker at once, a worker's commit wakes the API's event feed,
+and one shared poller feeds every socket."""
 
 from __future__ import annotations
 
 import asyncio
+import multiprocessing as mp
 import threading
 import time
 
 import pytest
+from sqlalchemy import select
 
 from rltrain_service.api.event_feed import EncodedEvent, EventFeed
+from rltrain_service.commit_signal import CommitNotifier, CommitSignal, watch_commits
+from rltrain_service.db.engine import Database
+from rltrain_service.db.models import Event
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import get_job
@@ -139,3 +145,59 @@ def test_an_empty_page_is_not_served_again_once_the_job_moves_on(db):
 
     asyncio.run(scenario())
     assert len(reads) == 2
+
+
+def test_a_database_reports_each_committed_write_and_not_a_rolled_back_one(settings):
+    commits = []
+    db = Database(settings.resolved_database_url(), on_commit=lambda: commits.append(1))
+    try:
+        job = add_job(db)
+        assert len(commits) == 1
+        with pytest.raises(RuntimeError), db.write() as session:
+            append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "never stored"})])
+            raise RuntimeError("rolled back")
+        with db.read() as session:
+            session.execute(select(Event)).all()
+        assert len(commits) == 1
+    finally:
+        db.dispose()
+
+
+def _commit_in_another_process(sender) -> None:
+    notify = CommitNotifier(sender)
+    for _ in range(3):
+        notify()
+
+
+def test_a_commit_in_a_worker_process_wakes_the_feed_before_its_next_poll(db):
+    job = add_job(db)
+    seen = get_job(db, job.id).last_seq
+    feed = EventFeed(db, interval=60.0)  # polling alone would take a minute
+    signal = CommitSignal(mp.get_context("spawn"))
+
+    async def scenario():
+        stop = watch_commits(signal.receiver, feed.poke)
+        waiter = asyncio.create_task(feed.wait_past(job.id, seen, asyncio.Event()))
+        await asyncio.sleep(0.2)  # the poller has read once and waits for its next tick
+        assert not waiter.done()
+        with db.write() as session:
+            append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "hello"})])
+        worker = mp.get_context("spawn").Process(target=_commit_in_another_process, args=(signal.sender,))
+        worker.start()
+        await asyncio.wait_for(waiter, timeout=30)
+        worker.join(10)
+        stop()
+        await feed.close()
+
+    asyncio.run(scenario())
+
+
+def test_a_worker_never_blocks_on_a_full_commit_pipe():
+    signal = CommitSignal(mp.get_context("spawn"))
+    notify = CommitNotifier(signal.sender)
+    started = time.monotonic()
+    for _ in range(200_000):  # far more bytes than a pipe holds, and nobody reads them
+        notify()
+    assert time.monotonic() - started < 10
+    signal.receiver.close()
+    notify()  # nobody will ever read: still no error

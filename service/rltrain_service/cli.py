@@ -51,8 +51,11 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     print(f"rltrain: API on http://{settings.host}:{settings.port} (docs at /docs), "
           f"{settings.workers} worker(s), auth {'on' if settings.auth else 'OFF'}, "
           f"database {settings.resolved_database_url()}", flush=True)
-    app = create_app(settings, on_job_queued=pool.job_queued)
-    server = _uvicorn_server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning"))
+    app = create_app(settings, on_job_queued=pool.job_queued, commits=pool.commits.receiver)
+    # Events are small JSON messages: compressing each one for each socket cost the API more CPU than the
+    # WebSocket handling itself (docs/benchmarks.md), for a few bytes saved on a local network.
+    server = _uvicorn_server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
+                                            ws_per_message_deflate=settings.ws_compression))
 
     def request_exit(*_: object) -> None:
         server.should_exit = True

@@ -30,6 +30,9 @@ class Settings(BaseSettings):
     events_poll_interval: float = Field(
         0.02, gt=0, description="Seconds between the API's checks for new events of the jobs being followed."
     )
+    ws_compression: bool = Field(
+        False, description="Offer permessage-deflate on event WebSockets (costs the API CPU per message per socket).",
+    )
     torch_threads: int = Field(1, ge=1, le=256, description="Torch intra-op threads per worker process.")
     warm_up: bool = Field(True, description="Workers train each agent briefly at start, so first jobs run at speed.")
 

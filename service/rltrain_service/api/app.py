@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from multiprocessing.connection import Connection
 
 from fastapi import APIRouter, Depends, FastAPI
 
@@ -13,6 +14,7 @@ from rltrain_service.api.errors import BodySizeLimit, install_error_handlers
 from rltrain_service.api.event_feed import EventFeed
 from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, jobs
+from rltrain_service.commit_signal import watch_commits
 from rltrain_service.db.engine import Database
 from rltrain_service.schemas import Health
 from rltrain_service.settings import Settings, load_plugins
@@ -20,8 +22,10 @@ from rltrain_service.settings import Settings, load_plugins
 API_PREFIX = "/api/v1"
 
 
-def create_app(settings: Settings | None = None, on_job_queued: Callable[[], None] | None = None) -> FastAPI:
-    """The API. ``on_job_queued`` is called after a job enters the queue (``serve`` wakes its workers)."""
+def create_app(settings: Settings | None = None, on_job_queued: Callable[[], None] | None = None,
+               commits: Connection | None = None) -> FastAPI:
+    """The API. ``on_job_queued`` is called after a job enters the queue (``serve`` wakes its workers);
+    ``commits`` is the receiving end of a ``CommitSignal`` from local workers (their events go out at once)."""
     settings = settings or Settings()
     load_plugins(settings)
 
@@ -29,9 +33,12 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.db = Database(settings.resolved_database_url())
         app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
+        stop_watching = watch_commits(commits, app.state.event_feed.poke) if commits is not None else None
         try:
             yield
         finally:
+            if stop_watching is not None:
+                stop_watching()
             await app.state.event_feed.close()
             app.state.db.dispose()
 

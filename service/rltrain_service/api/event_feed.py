@@ -3,7 +3,8 @@ and sockets of one job at the same position share one read of the new events.
 
 Workers are other processes (other machines, with PostgreSQL), so the API learns of new events from
 the database. Rather than every socket polling the event table, one task reads ``jobs.last_seq`` for
-the jobs someone is following, every ``interval`` seconds, in one query; a socket whose job moved
+the jobs someone is following, every ``interval`` seconds (or at once, when a local worker ``poke``s
+it after a commit: ``commit_signal.py``), in one query; a socket whose job moved
 past what it has sent asks ``page`` for its new events. Sockets that follow a job live sit at the
 same ``seq``, so they get one shared read, each event already encoded as JSON text. Events are
 append-only, so a page cached for ``after`` is always a correct prefix of what follows ``after``; a
@@ -48,6 +49,7 @@ class EventFeed:
         self._poller: asyncio.Task | None = None
         self._pages: dict[str, OrderedDict[int, asyncio.Future]] = {}
         self._followers: dict[str, int] = {}  # open sockets per job; its cached pages go with the last
+        self._poked = asyncio.Event()
 
     def join(self, job_id: str) -> None:
         self._followers[job_id] = self._followers.get(job_id, 0) + 1
@@ -103,6 +105,10 @@ class EventFeed:
                 self._waiters.pop(job_id, None)
                 self._latest.pop(job_id, None)
 
+    def poke(self) -> None:
+        """Read the database now rather than at the next tick: a local worker has just committed."""
+        self._poked.set()
+
     def _ensure_poller(self) -> None:
         if self._poller is None or self._poller.done():
             self._poller = asyncio.create_task(self._poll())
@@ -113,6 +119,7 @@ class EventFeed:
 
     async def _poll(self) -> None:
         while self._waiters:
+            self._poked.clear()  # a poke from here on makes another read right after this one
             try:
                 latest = await run_in_threadpool(self._read_last_seqs, list(self._waiters))
             except Exception:  # a transient database error: the next tick tries again
@@ -123,7 +130,10 @@ class EventFeed:
                     self._latest[job_id] = seq
                     for woken in self._waiters.get(job_id, ()):
                         woken.set()
-            await asyncio.sleep(self.interval)
+            try:
+                await asyncio.wait_for(self._poked.wait(), self.interval)
+            except TimeoutError:
+                pass
 
     async def close(self) -> None:
         if self._poller is not None:

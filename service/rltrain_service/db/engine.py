@@ -8,7 +8,7 @@ which under WAL never blocks a writer.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 from sqlalchemy import Engine, create_engine, event
@@ -22,8 +22,9 @@ SQLITE_BUSY_TIMEOUT_MS = 60_000
 class Database:
     """Holds the engine; ``write()`` and ``read()`` give sessions inside one transaction."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, on_commit: Callable[[], None] | None = None):
         self.url = url
+        self.on_commit = on_commit  # called after every committed write transaction
         parsed = make_url(url)
         self.is_sqlite = parsed.get_backend_name() == "sqlite"
         if self.is_sqlite:
@@ -43,6 +44,8 @@ class Database:
         """A session in a write transaction, committed on success and rolled back on error."""
         with self._write.begin() as session:
             yield session
+        if self.on_commit is not None:
+            self.on_commit()
 
     @contextmanager
     def read(self) -> Iterator[Session]:

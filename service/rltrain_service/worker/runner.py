@@ -13,6 +13,7 @@ import socket
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from typing import Any
 
 from rltrain_service.agents.trainer import run_training
@@ -74,10 +75,12 @@ class Worker:
     """Runs jobs one after another until ``shutdown`` is set."""
 
     def __init__(self, settings: Settings, shutdown: threading.Event | None = None, name: str | None = None,
-                 wakeup: Any = None):
+                 wakeup: Any = None, on_commit: Callable[[], None] | None = None):
         self.settings = settings
         self.wakeup = wakeup  # an Event-like object set when a job is queued, or None: poll only
-        self.db = Database(settings.resolved_database_url())
+        # on_commit: called after each write (``serve`` passes a CommitNotifier, so the API sends new
+        # events without waiting for its next poll)
+        self.db = Database(settings.resolved_database_url(), on_commit=on_commit)
         self.shutdown = shutdown or threading.Event()
         self.worker_id = name or f"{socket.gethostname()}:{os.getpid()}"
 
