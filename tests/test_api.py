@@ -28,6 +28,7 @@ def test_create_returns_201_location_and_resolved_defaults(api):
     assert job["hyperparameters"]["learning_rate"] == 0.1  # defaults filled in
     assert job["env_kwargs"] == {"size": 4, "max_steps": 100}
     assert job["progress"]["fraction"] == 0.0 and job["error"] is None
+    assert job["checkpoint"] == {"every_timesteps": None, "every_seconds": 30.0, "keep_last": 3}
     assert api.get(f"{API}/jobs/{job['id']}").json()["id"] == job["id"]
 
 

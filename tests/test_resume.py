@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -56,3 +58,31 @@ def test_stop_checkpoint_resume_continues_counters_and_state(agent, env):
     assert second.checkpoints[-1]["kind"] == "final"
     if agent == "dqn":
         assert checkpoint.metadata["state"]["replay"]["size"] == stopped.timesteps
+
+
+class SlowEpisodes(RecordingHooks):
+    """Each finished episode takes a few milliseconds more, so a short run spans a known minimum of time."""
+
+    def metric(self, kind, timestep, episode, values):
+        super().metric(kind, timestep, episode, values)
+        if kind == "episode":
+            time.sleep(0.005)
+
+
+@pytest.mark.parametrize("every_seconds, every_timesteps", [(0.1, None), (None, None), (0.1, 1_000_000)])
+def test_periodic_checkpoints_fall_due_by_training_time(every_seconds, every_timesteps):
+    config = TrainingConfig("q_learning", "GridWorld-v0", {}, hp_for("q_learning", "GridWorld-v0"), seed=0,
+                            total_episodes=120, eval_every_timesteps=None, checkpoint_every_seconds=every_seconds,
+                            checkpoint_every_timesteps=every_timesteps)
+    hooks = SlowEpisodes()
+    started = time.monotonic()
+    run_training(config, hooks)
+    elapsed = time.monotonic() - started  # at least 120 x 5 ms
+    periodic = [c for c in hooks.checkpoints if c["kind"] == "periodic"]
+    if every_seconds is None:
+        assert periodic == []
+    else:
+        # one per 0.1 s of training, give or take the episode in progress when each fell due
+        assert elapsed // 0.1 - 1 <= len(periodic) <= elapsed / 0.1 + 1
+        steps = [c["timestep"] for c in periodic]
+        assert steps == sorted(set(steps))

@@ -60,6 +60,7 @@ BAD_SPECS = [
                                     "hyperparameters": {"obs_low": [0.0]}}, 422, ["hyperparameters.obs_low"]),
     ("zero eval episodes", spec(eval={"every_timesteps": 100, "episodes": 0}), 422, ["eval.episodes"]),
     ("keep_last zero", spec(checkpoint={"every_timesteps": 100, "keep_last": 0}), 422, ["checkpoint.keep_last"]),
+    ("checkpoint every 0 seconds", spec(checkpoint={"every_seconds": 0}), 422, ["checkpoint.every_seconds"]),
     ("hyperparameters not an object", spec(hyperparameters=[1, 2]), 422, ["hyperparameters"]),
     ("body is a list", [OK], 422, ["body"]),
     ("body is not JSON", "{not json", 422, ["body", "invalid json"]),

@@ -126,7 +126,8 @@ def worker(concurrency: int) -> None:
 @click.option("--eval-every", type=int, default=None, help="Evaluate every N timesteps.")
 @click.option("--eval-episodes", type=int, default=None)
 @click.option("--stop-on-eval-return", type=float, default=None, help="Finish early once an evaluation reaches it.")
-@click.option("--checkpoint-every", type=int, default=None, help="Periodic checkpoint every N timesteps.")
+@click.option("--checkpoint-every", type=int, default=None,
+              help="Periodic checkpoint every N timesteps (by default one every 30 s of training).")
 @click.option("--name", default=None)
 @click.option("--priority", type=int, default=None)
 @click.option("--follow", is_flag=True, help="Show live progress until the job ends.")

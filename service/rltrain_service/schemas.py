@@ -20,9 +20,17 @@ class EvalConfig(StrictModel):
 
 
 class CheckpointConfig(StrictModel):
+    """When periodic (resumable) checkpoints are saved: every ``every_seconds`` of training, and/or every
+    ``every_timesteps`` env steps, whichever falls due first. They bound what a crashed worker loses;
+    a shutdown or pause saves one anyway."""
+
     every_timesteps: int | None = Field(
-        10_000, ge=1, le=100_000_000,
-        description="Save a periodic (resumable) checkpoint every this many env steps; null: none.",
+        None, ge=1, le=100_000_000,
+        description="Save a periodic (resumable) checkpoint every this many env steps; null: not by steps.",
+    )
+    every_seconds: float | None = Field(
+        30.0, ge=0.1, le=86_400.0,
+        description="Save a periodic checkpoint every this many seconds of training; null: not by time.",
     )
     keep_last: int = Field(3, ge=1, le=100, description="Periodic checkpoints kept (best and final always are).")
 

@@ -37,6 +37,7 @@ class TrainingConfig:
     stop_on_eval_return: float | None = None
     solved_return: float | None = None
     checkpoint_every_timesteps: int | None = None
+    checkpoint_every_seconds: float | None = None  # of this run's training time
 
 
 class TrainingHooks(Protocol):
@@ -201,6 +202,7 @@ class TrainingContext:
         self._next_eval = config.eval_every_timesteps or 0
         self._next_checkpoint = config.checkpoint_every_timesteps or 0
         self._last_poll = time.monotonic()
+        self._checkpoint_due_at = self._last_poll + (config.checkpoint_every_seconds or 0.0)
         self._sps_mark = (time.monotonic(), 0)
         self._evaluated_at = -1
         self.eval_seconds = 0.0  # wall time spent evaluating, so benchmarks can take it off the clock
@@ -227,6 +229,7 @@ class TrainingContext:
         self._next_checkpoint = int(state["next_checkpoint"])
         self._evaluated_at = self.timesteps
         self._sps_mark = (time.monotonic(), self.timesteps)
+        self._checkpoint_due_at = time.monotonic() + (self.config.checkpoint_every_seconds or 0.0)
 
     @property
     def budget_used(self) -> float:
@@ -251,11 +254,17 @@ class TrainingContext:
             while self._next_eval <= self.timesteps:
                 self._next_eval += c.eval_every_timesteps
             self.evaluate()
+        now = time.monotonic()
+        checkpoint_due = c.checkpoint_every_seconds is not None and now >= self._checkpoint_due_at
         if c.checkpoint_every_timesteps and self.timesteps >= self._next_checkpoint:
             while self._next_checkpoint <= self.timesteps:
                 self._next_checkpoint += c.checkpoint_every_timesteps
+            checkpoint_due = True
+        if checkpoint_due:
             self._save_checkpoint("periodic", None)
-        now = time.monotonic()
+            now = time.monotonic()
+            if c.checkpoint_every_seconds is not None:
+                self._checkpoint_due_at = now + c.checkpoint_every_seconds
         if now - self._last_poll >= self._POLL_SECONDS:
             self._last_poll = now
             self.hooks.progress(self.timesteps, self.episodes)

@@ -73,6 +73,7 @@ class Job(Base):
     stop_on_eval_return: Mapped[float | None] = mapped_column(Float)
     solved_return: Mapped[float | None] = mapped_column(Float)
     checkpoint_every_timesteps: Mapped[int | None] = mapped_column(BigInteger)
+    checkpoint_every_seconds: Mapped[float | None] = mapped_column(Float)
     checkpoint_keep_last: Mapped[int] = mapped_column(Integer)
     name: Mapped[str | None] = mapped_column(String(200))
     tags: Mapped[list[str]] = mapped_column(JSON)

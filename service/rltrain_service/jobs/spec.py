@@ -119,4 +119,5 @@ def training_config(job: Any) -> TrainingConfig:
         stop_on_eval_return=job.stop_on_eval_return,
         solved_return=job.solved_return,
         checkpoint_every_timesteps=job.checkpoint_every_timesteps,
+        checkpoint_every_seconds=job.checkpoint_every_seconds,
     )

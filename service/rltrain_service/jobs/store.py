@@ -73,6 +73,7 @@ def create_job(db: Database, spec: JobCreate, resolved: ResolvedJob, *, owner: s
         stop_on_eval_return=spec.stop_on_eval_return,
         solved_return=resolved.solved_return,
         checkpoint_every_timesteps=spec.checkpoint.every_timesteps,
+        checkpoint_every_seconds=spec.checkpoint.every_seconds,
         checkpoint_keep_last=spec.checkpoint.keep_last,
         name=spec.name,
         tags=list(spec.tags),
