@@ -22,6 +22,7 @@ from websockets.sync.client import connect
 from bench.agents import EVAL_EPISODES, EVAL_EVERY, ours
 
 SUBSCRIBERS = 10
+TERMINAL = ("succeeded", "failed", "cancelled")
 KEY = "rlt_bench-operator-key"
 AUTH = {"Authorization": f"Bearer {KEY}"}
 
@@ -97,11 +98,12 @@ def running_service(workers: int = 1) -> Iterator[RunningService]:
 
 def through_service(service: RunningService, seed: int,
                     budget: int = 100_000) -> tuple[float, int, dict[str, float]]:
-    """Seconds from submit to the terminal status event at every subscriber, how many events each saw,
-    and the CPU seconds the API process, the worker and this process's subscribers spent meanwhile."""
+    """Seconds from submit until the last subscriber has read the terminal status event, how many events
+    each saw, and the CPU seconds the API process, the worker and this process's subscribers spent meanwhile."""
     processes = {"api": [service.api_pid], "workers": service.worker_pids}
     ws_url = service.url.replace("http://", "ws://")
     counts = [0] * SUBSCRIBERS
+    received = [float("nan")] * SUBSCRIBERS  # when each subscriber read the terminal status event
     cpu_before = {name: sum(_cpu_seconds(p) for p in pids) for name, pids in processes.items()}
     own_before = time.process_time()
     spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
@@ -115,14 +117,20 @@ def through_service(service: RunningService, seed: int,
         with connect(f"{ws_url}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH) as ws:
             for message in ws:
                 counts[i] += 1
-                json.loads(message)
+                event = json.loads(message)
+                if event["type"] == "status" and event["data"]["status"] in TERMINAL:
+                    received[i] = time.perf_counter()
 
     threads = [threading.Thread(target=subscribe, args=(i,)) for i in range(SUBSCRIBERS)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(600)
-    elapsed = time.perf_counter() - started
+    # The user knows the job is solved once the terminal event has arrived; the close handshake that
+    # follows is not part of it.
+    if any(r != r for r in received):
+        raise RuntimeError(f"job {job_id}: a subscriber never read the terminal status event")
+    elapsed = max(received) - started
     cpu = {name: sum(_cpu_seconds(p) for p in pids) - cpu_before[name] for name, pids in processes.items()}
     cpu["subscribers"] = time.process_time() - own_before
     return elapsed, min(counts) if counts else 0, cpu

@@ -151,3 +151,34 @@ def test_expired_lease_is_requeued_then_fails_worker_lost_after_max_attempts(db)
     assert (row.status, row.error_code, row.attempts) == ("failed", "worker_lost", 2)
     assert statuses == ["queued", "running", "queued", "running", "failed"]
     assert claim_next_job(db, "w3", 30) is None
+
+
+def test_a_best_checkpoint_waits_for_the_flush_and_lands_in_order_with_the_metrics(db):
+    import threading
+
+    import numpy as np
+
+    from rltrain_service.db.models import Checkpoint
+    from rltrain_service.worker.hooks import JobHooks
+
+    job = add_job(db)
+    claim = claim_next_job(db, "w", 30)
+    hooks = JobHooks(db, claim, flush_interval=60.0, keep_last=3, stop=threading.Event())
+    tensors = {"w": np.arange(4, dtype=np.float32)}
+    for i in range(150):
+        hooks.metric("episode", i, i, {"return": float(i)})
+    hooks.checkpoint("best", 150, 150, 10.0, tensors, {"kind": "best"})
+    hooks.checkpoint("best", 150, 150, 12.0, tensors, {"kind": "best"})  # supersedes the first, unwritten
+    hooks.metric("episode", 151, 151, {"return": 151.0})
+    with db.read() as session:
+        assert session.scalars(select(Checkpoint).where(Checkpoint.job_id == job.id)).all() == []  # not yet
+    hooks.flush()
+    with db.read() as session:
+        stored = session.scalars(select(Checkpoint).where(Checkpoint.job_id == job.id)).all()
+        log = session.scalars(select(Event).where(Event.job_id == job.id).order_by(Event.seq)).all()
+        row = session.scalar(select(Job).where(Job.id == job.id))
+    assert [(c.kind, c.eval_return) for c in stored] == [("best", 12.0)]
+    after_claim = [e for e in log if e.type != "status"]
+    assert [e.type for e in after_claim] == ["metric"] * 150 + ["checkpoint", "metric"]
+    assert after_claim[150].data["id"] == stored[0].id
+    assert row.mean_return_last_100 == pytest.approx(np.mean([*range(51, 150), 151]))  # the last 100 returns

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import hashlib
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
 from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint, Job, utcnow
@@ -132,11 +133,28 @@ def heartbeat(db: Database, claim: Claim, lease_seconds: float, running_seconds:
         return HeartbeatReply(job.cancel_requested, job.pause_requested, job.time_limit_seconds)
 
 
+@dataclass(frozen=True)
+class NewCheckpoint:
+    """A checkpoint to store, with the events written before it (its own event follows them)."""
+
+    kind: str  # periodic | best | final
+    timestep: int
+    episode: int
+    eval_return: float | None
+    payload: bytes
+    keep_last: int
+    pending: list[NewEvent] = field(default_factory=list)
+
+
 def record_progress(db: Database, claim: Claim, events: list[NewEvent], timesteps: int, episodes: int,
-                    steps_per_second: float | None, result: dict[str, Any]) -> None:
-    """Write a batch of metric events and the job's progress in one transaction."""
+                    steps_per_second: float | None, result: dict[str, Any],
+                    checkpoint: NewCheckpoint | None = None) -> None:
+    """Write a batch of metric events and the job's progress in one transaction, after ``checkpoint``
+    (a best one that waited for this flush) when there is one."""
     with db.write() as session:
         job = _held_job(session, claim)
+        if checkpoint is not None:
+            _store_checkpoint(session, job, checkpoint)
         append_events(session, job.id, events)
         job.progress_timesteps = timesteps
         job.progress_episodes = episodes
@@ -147,30 +165,29 @@ def record_progress(db: Database, claim: Claim, events: list[NewEvent], timestep
             setattr(job, key, value)
 
 
-def save_checkpoint(db: Database, claim: Claim, *, kind: str, timestep: int, episode: int,
-                    eval_return: float | None, payload: bytes, keep_last: int,
-                    pending: list[NewEvent]) -> Checkpoint:
-    """Store a checkpoint (with the metrics written before it) and prune old ones, atomically.
-
-    Kept: the ``keep_last`` newest periodic checkpoints, the newest best, and every final.
-    """
+def save_checkpoint(db: Database, claim: Claim, checkpoint: NewCheckpoint) -> Checkpoint:
+    """Store a checkpoint (with the metrics written before it) and prune old ones, atomically."""
     with db.write() as session:
-        job = _held_job(session, claim)
-        if kind in ("periodic", "best"):
-            keep = keep_last if kind == "periodic" else 1
-            # Before the new one is added: of the stored ones, all but the newest keep - 1 go.
-            stale = (select(Checkpoint.pk).where(Checkpoint.job_id == job.id, Checkpoint.kind == kind)
-                     .order_by(Checkpoint.pk.desc()).offset(keep - 1))
-            session.execute(delete(Checkpoint).where(Checkpoint.pk.in_(stale.scalar_subquery())))
-        checkpoint = Checkpoint(
-            id=f"ckpt_{secrets.token_hex(8)}", job_id=job.id, kind=kind, timestep=timestep, episode=episode,
-            eval_return=eval_return, sha256=hashlib.sha256(payload).hexdigest(), size_bytes=len(payload),
-            created_at=utcnow(), payload=payload,
-        )
-        session.add(checkpoint)
-        # The metrics written before it, then the checkpoint event, in one insert.
-        append_events(session, job.id, [*pending, NewEvent("checkpoint", checkpoint_public(checkpoint))])
-        return checkpoint
+        return _store_checkpoint(session, _held_job(session, claim), checkpoint)
+
+
+def _store_checkpoint(session: Session, job: Job, new: NewCheckpoint) -> Checkpoint:
+    """Kept: the ``keep_last`` newest periodic checkpoints, the newest best, and every final."""
+    if new.kind in ("periodic", "best"):
+        keep = new.keep_last if new.kind == "periodic" else 1
+        # Before the new one is added: of the stored ones, all but the newest keep - 1 go.
+        stale = (select(Checkpoint.pk).where(Checkpoint.job_id == job.id, Checkpoint.kind == new.kind)
+                 .order_by(Checkpoint.pk.desc()).offset(keep - 1))
+        session.execute(delete(Checkpoint).where(Checkpoint.pk.in_(stale.scalar_subquery())))
+    checkpoint = Checkpoint(
+        id=f"ckpt_{secrets.token_hex(8)}", job_id=job.id, kind=new.kind, timestep=new.timestep,
+        episode=new.episode, eval_return=new.eval_return, sha256=hashlib.sha256(new.payload).hexdigest(),
+        size_bytes=len(new.payload), created_at=utcnow(), payload=new.payload,
+    )
+    session.add(checkpoint)
+    # The metrics written before it, then the checkpoint event, in one insert.
+    append_events(session, job.id, [*new.pending, NewEvent("checkpoint", checkpoint_public(checkpoint))])
+    return checkpoint
 
 
 def finish_job(db: Database, claim: Claim, status: JobStatus, *, error_code: str | None = None,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -12,7 +13,7 @@ import numpy as np
 from rltrain._checkpoint import write_checkpoint
 from rltrain_service.db.engine import Database
 from rltrain_service.jobs.events import NewEvent
-from rltrain_service.jobs.queue import Claim, record_progress, save_checkpoint
+from rltrain_service.jobs.queue import Claim, NewCheckpoint, record_progress, save_checkpoint
 
 MAX_BATCH = 500
 
@@ -33,11 +34,11 @@ class JobHooks:
         self.episodes = 0
         self.steps_per_second: float | None = None
         self.result: dict[str, Any] = {}
-        self._recent: list[float] = []
+        self._recent: deque[float] = deque(maxlen=100)  # returns of the last 100 episodes; averaged at flush
         self._last_flush = time.monotonic()
         self._rate_mark = (time.monotonic(), 0)
         # The newest "best" checkpoint not yet written, with the events that came before it.
-        self._best: tuple[dict[str, Any], list[NewEvent]] | None = None
+        self._best: NewCheckpoint | None = None
 
     def metric(self, kind: str, timestep: int, episode: int, values: dict[str, float]) -> None:
         self.pending.append(NewEvent("metric", {"values": values}, kind=kind, timestep=timestep, episode=episode))
@@ -48,8 +49,6 @@ class JobHooks:
             self.result["best_eval_return"] = mean if best is None else max(best, mean)
         elif kind == "episode":
             self._recent.append(values["return"])
-            self._recent = self._recent[-100:]
-            self.result["mean_return_last_100"] = float(np.mean(self._recent))
         if len(self.pending) >= MAX_BATCH:
             self.flush()
 
@@ -71,14 +70,17 @@ class JobHooks:
         return self.stop_reason in ("shutdown", "pause")
 
     def flush(self) -> None:
-        self._write_best()
+        """Write the buffered metrics, a waiting best checkpoint and the job's progress, in one transaction."""
         now = time.monotonic()
         mark_time, mark_steps = self._rate_mark
         if now - mark_time >= 0.5 or (self.steps_per_second is None and now > mark_time):
             self.steps_per_second = (self.timesteps - mark_steps) / (now - mark_time)
             self._rate_mark = (now, self.timesteps)
+        if self._recent:
+            self.result["mean_return_last_100"] = sum(self._recent) / len(self._recent)
         record_progress(self.db, self.claim, self.pending, self.timesteps, self.episodes, self.steps_per_second,
-                        self.result)
+                        self.result, checkpoint=self._best)
+        self._best = None
         self.pending = []
         self._last_flush = now
 
@@ -89,22 +91,19 @@ class JobHooks:
         checkpoint = {"kind": kind, "timestep": timestep, "episode": episode, "eval_return": eval_return,
                       "payload": write_checkpoint(tensors, metadata)}  # serialised now: tensors may be views
         if kind == "best":
-            earlier = self._best[1] if self._best is not None else []  # a superseded best keeps its events
-            self._best = (checkpoint, earlier + self.pending)
+            earlier = self._best.pending if self._best is not None else []  # a superseded best keeps its events
+            self._best = NewCheckpoint(**checkpoint, keep_last=self.keep_last, pending=earlier + self.pending)
             self.pending = []
             return
         self._write_best()
-        self._save(checkpoint, self.pending)
+        save_checkpoint(self.db, self.claim, NewCheckpoint(**checkpoint, keep_last=self.keep_last,
+                                                           pending=self.pending))
         self.pending = []
 
     def _write_best(self) -> None:
         if self._best is not None:
-            checkpoint, events = self._best
-            self._best = None
-            self._save(checkpoint, events)
-
-    def _save(self, checkpoint: dict[str, Any], pending: list[NewEvent]) -> None:
-        save_checkpoint(self.db, self.claim, keep_last=self.keep_last, pending=pending, **checkpoint)
+            best, self._best = self._best, None
+            save_checkpoint(self.db, self.claim, best)
 
     def take_pending(self) -> list[NewEvent]:
         """The events not yet written, for the transaction that ends the job (a waiting best goes first)."""
