@@ -20,9 +20,9 @@ import httpx
 from websockets.sync.client import connect
 
 from bench.agents import EVAL_EPISODES, EVAL_EVERY, ours
+from rltrain_service.jobs.status import JobStatus
 
 SUBSCRIBERS = 10
-TERMINAL = ("succeeded", "failed", "cancelled")
 KEY = "rlt_bench-operator-key"
 AUTH = {"Authorization": f"Bearer {KEY}"}
 
@@ -103,7 +103,7 @@ def through_service(service: RunningService, seed: int,
     processes = {"api": [service.api_pid], "workers": service.worker_pids}
     ws_url = service.url.replace("http://", "ws://")
     counts = [0] * SUBSCRIBERS
-    received = [float("nan")] * SUBSCRIBERS  # when each subscriber read the terminal status event
+    received: list[float | None] = [None] * SUBSCRIBERS  # when each subscriber read the terminal status event
     cpu_before = {name: sum(_cpu_seconds(p) for p in pids) for name, pids in processes.items()}
     own_before = time.process_time()
     spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
@@ -118,7 +118,7 @@ def through_service(service: RunningService, seed: int,
             for message in ws:
                 counts[i] += 1
                 event = json.loads(message)
-                if event["type"] == "status" and event["data"]["status"] in TERMINAL:
+                if event["type"] == "status" and JobStatus(event["data"]["status"]).is_terminal():
                     received[i] = time.perf_counter()
 
     threads = [threading.Thread(target=subscribe, args=(i,)) for i in range(SUBSCRIBERS)]
@@ -128,7 +128,7 @@ def through_service(service: RunningService, seed: int,
         t.join(600)
     # The user knows the job is solved once the terminal event has arrived; the close handshake that
     # follows is not part of it.
-    if any(r != r for r in received):
+    if None in received:
         raise RuntimeError(f"job {job_id}: a subscriber never read the terminal status event")
     elapsed = max(received) - started
     cpu = {name: sum(_cpu_seconds(p) for p in pids) - cpu_before[name] for name, pids in processes.items()}

@@ -186,14 +186,21 @@ def test_many_idle_subscribers_do_not_hold_a_job_back(server, client):
             ws.close()
 
 
+def run_a_first_job(client: Client) -> None:
+    """One tiny job to the end: the worker has started up and is idle, so what a test times next is
+    the service's own latency."""
+    warm = client.wait(client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=1, seed=0).id,
+                       timeout=90)
+    assert warm.status == "succeeded"
+
+
 def test_serve_wakes_its_worker_when_a_job_is_queued(tmp_path):
     # Polling alone would leave the job queued for up to a minute; serve's wake-up starts it at once.
     running = start_server(tmp_path, workers=1, RLTRAIN_POLL_INTERVAL="60")
     try:
         with Client(running.url, api_key=OPERATOR_KEY) as c:
-            warm = c.wait(c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=1, seed=0).id, timeout=90)
-            assert warm.status == "succeeded"  # the worker is up and idle, in its minute-long sleep
-            time.sleep(0.5)
+            run_a_first_job(c)
+            time.sleep(0.5)  # the worker is in its minute-long sleep
             started = time.monotonic()
             job = c.wait(c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=5, seed=1).id, timeout=30)
             assert job.status == "succeeded"
@@ -207,8 +214,7 @@ def test_serve_streams_a_local_workers_events_without_waiting_for_its_poll(tmp_p
     running = start_server(tmp_path, workers=1, RLTRAIN_EVENTS_POLL_INTERVAL="30")
     try:
         with Client(running.url, api_key=OPERATOR_KEY) as c:
-            warm = c.wait(c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=1, seed=0).id, timeout=90)
-            assert warm.status == "succeeded"  # the worker is up: what follows is the stream's own latency
+            run_a_first_job(c)
             job = c.submit(agent="q_learning", env="GridWorld-v0", total_episodes=20, seed=0)
             url = f"ws://127.0.0.1:{running.port}/api/v1/jobs/{job.id}/events?after=0"
             started = time.monotonic()

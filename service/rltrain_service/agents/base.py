@@ -202,7 +202,7 @@ class TrainingContext:
         self._next_eval = config.eval_every_timesteps or 0
         self._next_checkpoint = config.checkpoint_every_timesteps or 0
         self._last_poll = time.monotonic()
-        self._checkpoint_due_at = self._last_poll + (config.checkpoint_every_seconds or 0.0)
+        self._restart_checkpoint_clock()
         self._sps_mark = (time.monotonic(), 0)
         self._evaluated_at = -1
         self.eval_seconds = 0.0  # wall time spent evaluating, so benchmarks can take it off the clock
@@ -229,6 +229,10 @@ class TrainingContext:
         self._next_checkpoint = int(state["next_checkpoint"])
         self._evaluated_at = self.timesteps
         self._sps_mark = (time.monotonic(), self.timesteps)
+        self._restart_checkpoint_clock()
+
+    def _restart_checkpoint_clock(self) -> None:
+        """The next time-based periodic checkpoint falls due ``checkpoint_every_seconds`` from now."""
         self._checkpoint_due_at = time.monotonic() + (self.config.checkpoint_every_seconds or 0.0)
 
     @property
@@ -262,9 +266,8 @@ class TrainingContext:
             checkpoint_due = True
         if checkpoint_due:
             self._save_checkpoint("periodic", None)
+            self._restart_checkpoint_clock()
             now = time.monotonic()
-            if c.checkpoint_every_seconds is not None:
-                self._checkpoint_due_at = now + c.checkpoint_every_seconds
         if now - self._last_poll >= self._POLL_SECONDS:
             self._last_poll = now
             self.hooks.progress(self.timesteps, self.episodes)
