@@ -51,7 +51,8 @@ def wait_for(api, job_id, predicate, timeout=60.0):
 
 
 def test_pause_checkpoints_and_resume_continues(api, worker):
-    job_id = api.post(f"{API}/jobs", json={**LONG_DQN, "total_timesteps": 4000}).json()["id"]
+    # long enough that the pause (seen at the next heartbeat) lands before the job ends on a fast machine
+    job_id = api.post(f"{API}/jobs", json={**LONG_DQN, "total_timesteps": 20_000}).json()["id"]
     wait_for(api, job_id, lambda j: j["status"] == "running" and j["progress"]["timesteps"] > 1000)
     paused = api.post(f"{API}/jobs/{job_id}/pause")
     assert paused.status_code == 202 and paused.json()["pause_requested"]
@@ -63,7 +64,7 @@ def test_pause_checkpoints_and_resume_continues(api, worker):
     assert api.get(f"{API}/jobs/{job_id}").json()["status"] == "paused"  # nobody picks a paused job up
     assert api.post(f"{API}/jobs/{job_id}/resume").json()["status"] == "queued"
     done = wait_for(api, job_id, lambda j: j["status"] == "succeeded")
-    assert done["attempts"] == 2 and done["progress"]["timesteps"] >= 4000
+    assert done["attempts"] == 2 and done["progress"]["timesteps"] >= 20_000
     steps = [m["timestep"] for m in api.get(f"{API}/jobs/{job_id}/metrics", params={"limit": 5000}).json()["data"]]
     assert min(steps[len(steps) // 2:]) > 0  # the second half of the stream continued, not from zero
     assert api.post(f"{API}/jobs/{job_id}/pause").status_code == 409
