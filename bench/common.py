@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import platform
-import statistics
 import time
 from dataclasses import dataclass
 
@@ -49,8 +48,15 @@ class SolveClock:
 
 
 def median(values: list[float | None]) -> float | None:
-    present = [v for v in values if v is not None]
-    return statistics.median(present) if len(present) == len(values) and present else None
+    """The median with an unsolved run (None) ranked slower than any solved one; None if that is the middle."""
+    if not values:
+        return None
+    ranked = sorted(values, key=lambda v: (v is None, v or 0.0))
+    middle = len(ranked) // 2
+    if len(ranked) % 2:
+        return ranked[middle]
+    low, high = ranked[middle - 1], ranked[middle]
+    return None if low is None or high is None else (low + high) / 2
 
 
 def machine() -> str:

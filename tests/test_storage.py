@@ -10,7 +10,15 @@ from sqlalchemy import inspect, select, text
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event, Job
 from rltrain_service.jobs.events import NewEvent, append_events
-from rltrain_service.jobs.queue import Claim, LeaseLost, claim_next_job, finish_job, heartbeat, record_progress
+from rltrain_service.jobs.queue import (
+    Claim,
+    LeaseLost,
+    ProgressUpdate,
+    claim_next_job,
+    finish_job,
+    heartbeat,
+    record_progress,
+)
 from rltrain_service.jobs.status import IllegalTransition, JobStatus, check_transition
 
 from .factories import add_job
@@ -97,7 +105,7 @@ def test_writes_from_a_stale_lease_are_refused(db):
     with pytest.raises(LeaseLost):
         heartbeat(db, stale, 30)
     with pytest.raises(LeaseLost):
-        record_progress(db, stale, [], 1, 1, None, {})
+        record_progress(db, stale, ProgressUpdate([], 1, 1))
     with pytest.raises(LeaseLost):
         finish_job(db, stale, JobStatus.SUCCEEDED)
     finish_job(db, claim, JobStatus.SUCCEEDED)
@@ -120,7 +128,7 @@ def test_progress_batches_land_with_the_job_progress(db):
     claim = claim_next_job(db, "w", 30)
     events = [NewEvent("metric", {"values": {"return": float(i)}}, kind="episode", timestep=i, episode=i)
               for i in range(1, 201)]
-    record_progress(db, claim, events, 200, 200, 1234.0, {"mean_return_last_100": 150.5})
+    record_progress(db, claim, ProgressUpdate(events, 200, 200, 1234.0, {"mean_return_last_100": 150.5}))
     with db.read() as session:
         row = session.scalar(select(Job).where(Job.id == job.id))
         count = len(list(session.scalars(select(Event).where(Event.job_id == job.id, Event.type == "metric"))))
@@ -141,7 +149,7 @@ def test_expired_lease_is_requeued_then_fails_worker_lost_after_max_attempts(db)
     second = claim_next_job(db, "w2", lease_seconds=0.2)
     assert (second.job_id, second.attempt) == (job.id, 2)
     with pytest.raises(LeaseLost):  # the first worker, waking up, is fenced off
-        record_progress(db, first, [], 10, 1, None, {})
+        record_progress(db, first, ProgressUpdate([], 10, 1))
     time.sleep(0.3)
     assert requeue_expired_leases(db, max_attempts=2) == [job.id]
     with db.read() as session:
@@ -182,3 +190,34 @@ def test_a_best_checkpoint_waits_for_the_flush_and_lands_in_order_with_the_metri
     assert [e.type for e in after_claim] == ["metric"] * 150 + ["checkpoint", "metric"]
     assert after_claim[150].data["id"] == stored[0].id
     assert row.mean_return_last_100 == pytest.approx(np.mean([*range(51, 150), 151]))  # the last 100 returns
+
+
+def test_finishing_a_job_writes_its_last_progress_and_best_checkpoint_before_the_status_event(db):
+    import threading
+
+    import numpy as np
+
+    from rltrain_service.db.models import Checkpoint
+    from rltrain_service.worker.hooks import JobHooks
+
+    job = add_job(db)
+    claim = claim_next_job(db, "w", 30)
+    commits = []
+    db.on_commit = lambda seqs: commits.append(dict(seqs))
+    hooks = JobHooks(db, claim, flush_interval=60.0, keep_last=3, stop=threading.Event())
+    for i in range(1, 31):
+        hooks.metric("episode", i, i, {"return": float(i)})
+    hooks.checkpoint("best", 30, 30, 20.0, {"w": np.zeros(2, dtype=np.float32)}, {"kind": "best"})
+    hooks.metric("episode", 31, 31, {"return": 31.0})
+    hooks.timesteps, hooks.episodes = 31, 31
+    finish_job(db, claim, JobStatus.SUCCEEDED, progress=hooks.take_progress())
+    assert len(commits) == 1  # one transaction: metrics, checkpoint and the end
+    with db.read() as session:
+        log = session.scalars(select(Event).where(Event.job_id == job.id).order_by(Event.seq)).all()
+        row = session.scalar(select(Job).where(Job.id == job.id))
+        stored = session.scalars(select(Checkpoint).where(Checkpoint.job_id == job.id)).all()
+    assert [e.type for e in log[2:]] == ["metric"] * 30 + ["checkpoint", "metric", "status"]
+    assert log[-1].data["status"] == "succeeded"
+    assert (row.status, row.progress_timesteps, row.progress_episodes) == ("succeeded", 31, 31)
+    assert row.mean_return_last_100 == pytest.approx(np.mean(range(1, 32)))
+    assert [c.kind for c in stored] == ["best"]

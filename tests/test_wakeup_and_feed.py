@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import multiprocessing as mp
+import select as select_module
 import threading
 import time
 
@@ -12,9 +13,9 @@ import pytest
 from sqlalchemy import select
 
 from rltrain_service.api.event_feed import EncodedEvent, EventFeed
-from rltrain_service.commit_signal import CommitNotifier, CommitSignal, watch_commits
+from rltrain_service.commit_signal import CommitNotifier, CommitSignal, LineReader, encode, watch_commits
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import Event
+from rltrain_service.db.models import Event, Job
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import get_job
@@ -147,45 +148,71 @@ def test_an_empty_page_is_not_served_again_once_the_job_moves_on(db):
     assert len(reads) == 2
 
 
-def test_a_database_reports_each_committed_write_and_not_a_rolled_back_one(settings):
+def test_a_database_reports_the_last_seqs_of_each_committed_write_with_events_and_nothing_else(settings):
     commits = []
-    db = Database(settings.resolved_database_url(), on_commit=lambda: commits.append(1))
+    db = Database(settings.resolved_database_url(), on_commit=lambda seqs: commits.append(dict(seqs)))
     try:
         job = add_job(db)
-        assert len(commits) == 1
+        other = add_job(db)
+        assert commits == [{job.id: 1}, {other.id: 1}]  # each job's "queued" status event
+        with db.write() as session:
+            append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "a"})] * 3)
+            append_events(session, other.id, [NewEvent("log", {"level": "info", "message": "b"})])
+            append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "c"})])
+        assert commits[-1] == {job.id: 5, other.id: 2}
         with pytest.raises(RuntimeError), db.write() as session:
             append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "never stored"})])
             raise RuntimeError("rolled back")
+        with db.write() as session:  # a write without events (a heartbeat, say) says nothing
+            session.get(Job, job.pk).heartbeat_at = None
         with db.read() as session:
             session.execute(select(Event)).all()
-        assert len(commits) == 1
+        assert len(commits) == 3
     finally:
         db.dispose()
 
 
-def _commit_in_another_process(sender) -> None:
+def test_commit_lines_survive_being_split_across_reads_and_bad_lines_are_skipped():
+    writes = encode({f"job_{i:016x}": 10**9 + i for i in range(400)})
+    assert len(writes) > 1 and all(len(w) <= select_module.PIPE_BUF and w.endswith(b"\n") for w in writes)
+    data = b"".join(writes)
+    reader = LineReader()
+    pairs = []
+    for start in range(0, len(data), 7):  # reads that end anywhere, mid-line included
+        pairs += reader.feed(data[start:start + 7])
+    assert pairs == [(f"job_{i:016x}", 10**9 + i) for i in range(400)]
+    assert reader.feed(b"garbage\njob_a 3\n") == [("job_a", 3)]
+
+
+def _commit_in_another_process(sender, job_id, seq) -> None:
     notify = CommitNotifier(sender)
-    for _ in range(3):
-        notify()
+    notify({job_id: seq})
 
 
 def test_a_commit_in_a_worker_process_wakes_the_feed_before_its_next_poll(db):
     job = add_job(db)
     seen = get_job(db, job.id).last_seq
     feed = EventFeed(db, interval=60.0)  # polling alone would take a minute
+    reads = []
+    read = feed._read_last_seqs
+    feed._read_last_seqs = lambda ids: reads.append(1) or read(ids)
     signal = CommitSignal(mp.get_context("spawn"))
 
     async def scenario():
-        stop = watch_commits(signal.receiver, feed.poke)
+        stop = watch_commits(signal.receiver, feed.advance)
         waiter = asyncio.create_task(feed.wait_past(job.id, seen, asyncio.Event()))
         await asyncio.sleep(0.2)  # the poller has read once and waits for its next tick
-        assert not waiter.done()
+        assert not waiter.done() and len(reads) == 1
         with db.write() as session:
-            append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "hello"})])
-        worker = mp.get_context("spawn").Process(target=_commit_in_another_process, args=(signal.sender,))
+            last = append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "hello"})])
+        worker = mp.get_context("spawn").Process(target=_commit_in_another_process,
+                                                 args=(signal.sender, job.id, last))
         worker.start()
         await asyncio.wait_for(waiter, timeout=30)
         worker.join(10)
+        assert len(reads) == 1  # the line itself woke the socket: no read of the database
+        feed.advance("job_nobody_follows", 5)  # ignored
+        assert "job_nobody_follows" not in feed._latest
         stop()
         await feed.close()
 
@@ -196,8 +223,8 @@ def test_a_worker_never_blocks_on_a_full_commit_pipe():
     signal = CommitSignal(mp.get_context("spawn"))
     notify = CommitNotifier(signal.sender)
     started = time.monotonic()
-    for _ in range(200_000):  # far more bytes than a pipe holds, and nobody reads them
-        notify()
+    for i in range(100_000):  # far more bytes than a pipe holds, and nobody reads them
+        notify({"job_0123456789abcdef": i})
     assert time.monotonic() - started < 10
     signal.receiver.close()
-    notify()  # nobody will ever read: still no error
+    notify({"job_0123456789abcdef": 0})  # nobody will ever read: still no error

@@ -33,7 +33,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.db = Database(settings.resolved_database_url())
         app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
-        stop_watching = watch_commits(commits, app.state.event_feed.poke) if commits is not None else None
+        stop_watching = watch_commits(commits, app.state.event_feed.advance) if commits is not None else None
         try:
             yield
         finally:

@@ -3,10 +3,11 @@ and sockets of one job at the same position share one read of the new events.
 
 Workers are other processes (other machines, with PostgreSQL), so the API learns of new events from
 the database. Rather than every socket polling the event table, one task reads ``jobs.last_seq`` for
-the jobs someone is following, every ``interval`` seconds (or at once, when a local worker ``poke``s
-it after a commit: ``commit_signal.py``), in one query; a socket whose job moved
-past what it has sent asks ``page`` for its new events. Sockets that follow a job live sit at the
-same ``seq``, so they get one shared read, each event already encoded as JSON text. Events are
+the jobs someone is following, every ``interval`` seconds, in one query; a local worker also says when
+it has written a job's events (``commit_signal.py``, ``advance``), which wakes that job's sockets with
+no read at all. A socket whose job moved past what it has sent asks ``page`` for its new events.
+Sockets that follow a job live sit at the same ``seq``, so they get one shared read, each event already
+encoded as JSON text. Events are
 append-only, so a page cached for ``after`` is always a correct prefix of what follows ``after``; a
 socket that needs more finds the job still ahead and asks again from its new position. An empty page
 is the one answer that is not kept: it would be a prefix of everything, and lead nowhere.
@@ -21,7 +22,7 @@ from collections.abc import Awaitable, Callable
 from typing import NamedTuple
 
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Job
@@ -29,6 +30,7 @@ from rltrain_service.db.models import Job
 log = logging.getLogger("rltrain.api")
 
 PAGES_PER_JOB = 8  # cached reads per followed job (each up to one page of events)
+_LAST_SEQS = select(Job.id, Job.last_seq).where(Job.id.in_(bindparam("ids", expanding=True)))
 
 
 class EncodedEvent(NamedTuple):
@@ -49,7 +51,6 @@ class EventFeed:
         self._poller: asyncio.Task | None = None
         self._pages: dict[str, OrderedDict[int, asyncio.Future]] = {}
         self._followers: dict[str, int] = {}  # open sockets per job; its cached pages go with the last
-        self._poked = asyncio.Event()
 
     def join(self, job_id: str) -> None:
         self._followers[job_id] = self._followers.get(job_id, 0) + 1
@@ -105,35 +106,36 @@ class EventFeed:
                 self._waiters.pop(job_id, None)
                 self._latest.pop(job_id, None)
 
-    def poke(self) -> None:
-        """Read the database now rather than at the next tick: a local worker has just committed."""
-        self._poked.set()
+    def advance(self, job_id: str, last_seq: int) -> None:
+        """A local worker has committed the job's events up to ``last_seq``: wake its sockets now."""
+        if job_id in self._waiters:
+            self._moved(job_id, last_seq)
+
+    def _moved(self, job_id: str, seq: int) -> None:
+        if seq > self._latest.get(job_id, -1):
+            self._latest[job_id] = seq
+            for woken in self._waiters.get(job_id, ()):
+                woken.set()
 
     def _ensure_poller(self) -> None:
         if self._poller is None or self._poller.done():
             self._poller = asyncio.create_task(self._poll())
 
     def _read_last_seqs(self, job_ids: list[str]) -> dict[str, int]:
-        with self.db.read() as session:
-            return dict(session.execute(select(Job.id, Job.last_seq).where(Job.id.in_(job_ids))).all())
+        # Core, not an ORM session: this runs every tick while anyone follows a job (~0.25 ms vs ~0.6 ms).
+        with self.db.read_connection() as connection:
+            return dict(connection.execute(_LAST_SEQS, {"ids": job_ids}).all())
 
     async def _poll(self) -> None:
         while self._waiters:
-            self._poked.clear()  # a poke from here on makes another read right after this one
             try:
                 latest = await run_in_threadpool(self._read_last_seqs, list(self._waiters))
             except Exception:  # a transient database error: the next tick tries again
                 log.exception("event feed: reading jobs.last_seq failed")
                 latest = {}
             for job_id, seq in latest.items():
-                if seq > self._latest.get(job_id, -1):
-                    self._latest[job_id] = seq
-                    for woken in self._waiters.get(job_id, ()):
-                        woken.set()
-            try:
-                await asyncio.wait_for(self._poked.wait(), self.interval)
-            except TimeoutError:
-                pass
+                self._moved(job_id, seq)
+            await asyncio.sleep(self.interval)
 
     async def close(self) -> None:
         if self._poller is not None:

@@ -8,23 +8,26 @@ which under WAL never blocks a writer.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 _READ_OPTION = "rltrain_read_only"
 SQLITE_BUSY_TIMEOUT_MS = 60_000
+# session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
+APPENDED_EVENTS = "rltrain.appended_events"
 
 
 class Database:
     """Holds the engine; ``write()`` and ``read()`` give sessions inside one transaction."""
 
-    def __init__(self, url: str, on_commit: Callable[[], None] | None = None):
+    def __init__(self, url: str, on_commit: Callable[[Mapping[str, int]], None] | None = None):
         self.url = url
-        self.on_commit = on_commit  # called after every committed write transaction
+        # called after each committed write transaction that appended events, with {job id: last seq}
+        self.on_commit = on_commit
         parsed = make_url(url)
         self.is_sqlite = parsed.get_backend_name() == "sqlite"
         if self.is_sqlite:
@@ -37,21 +40,29 @@ class Database:
         else:
             self.engine = create_engine(url, pool_pre_ping=True)
         self._write = sessionmaker(self.engine, expire_on_commit=False)
-        self._read = sessionmaker(self.engine.execution_options(**{_READ_OPTION: True}), expire_on_commit=False)
+        self._read_engine = self.engine.execution_options(**{_READ_OPTION: True})
+        self._read = sessionmaker(self._read_engine, expire_on_commit=False)
 
     @contextmanager
     def write(self) -> Iterator[Session]:
         """A session in a write transaction, committed on success and rolled back on error."""
         with self._write.begin() as session:
             yield session
-        if self.on_commit is not None:
-            self.on_commit()
+        appended = session.info.get(APPENDED_EVENTS)
+        if appended and self.on_commit is not None:
+            self.on_commit(appended)
 
     @contextmanager
     def read(self) -> Iterator[Session]:
         """A session in a read-only transaction."""
         with self._read() as session, session.begin():
             yield session
+
+    @contextmanager
+    def read_connection(self) -> Iterator[Connection]:
+        """A Core connection in a read-only transaction: for hot reads that need no ORM session."""
+        with self._read_engine.connect() as connection, connection.begin():
+            yield connection
 
     def dispose(self) -> None:
         self.engine.dispose()

@@ -12,6 +12,7 @@ from pydantic_core import to_jsonable_python
 from sqlalchemy import insert, select, update
 from sqlalchemy.orm import Session
 
+from rltrain_service.db.engine import APPENDED_EVENTS
 from rltrain_service.db.models import Event, Job, utcnow
 
 
@@ -41,6 +42,7 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
          "episode": e.episode, "time": e.time or now, "data": to_jsonable_python(e.data)}
         for i, e in enumerate(events)
     ])
+    session.info.setdefault(APPENDED_EVENTS, {})[job_id] = last  # for Database.on_commit
     return last
 
 

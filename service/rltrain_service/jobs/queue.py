@@ -146,23 +146,36 @@ class NewCheckpoint:
     pending: list[NewEvent] = field(default_factory=list)
 
 
-def record_progress(db: Database, claim: Claim, events: list[NewEvent], timesteps: int, episodes: int,
-                    steps_per_second: float | None, result: dict[str, Any],
-                    checkpoint: NewCheckpoint | None = None) -> None:
-    """Write a batch of metric events and the job's progress in one transaction, after ``checkpoint``
-    (a best one that waited for this flush) when there is one."""
+@dataclass(frozen=True)
+class ProgressUpdate:
+    """What a worker writes at each metrics flush: the new events, the job's counters and results, and a
+    ``best`` checkpoint that waited for the flush (stored before the events)."""
+
+    events: list[NewEvent]
+    timesteps: int
+    episodes: int
+    steps_per_second: float | None = None
+    result: dict[str, Any] = field(default_factory=dict)
+    checkpoint: NewCheckpoint | None = None
+
+
+def record_progress(db: Database, claim: Claim, progress: ProgressUpdate) -> None:
+    """Write a batch of events and the job's progress in one transaction."""
     with db.write() as session:
-        job = _held_job(session, claim)
-        if checkpoint is not None:
-            _store_checkpoint(session, job, checkpoint)
-        append_events(session, job.id, events)
-        job.progress_timesteps = timesteps
-        job.progress_episodes = episodes
-        if steps_per_second is not None:
-            job.steps_per_second = steps_per_second
-        job.progress_updated_at = utcnow()
-        for key, value in result.items():
-            setattr(job, key, value)
+        _write_progress(session, _held_job(session, claim), progress)
+
+
+def _write_progress(session: Session, job: Job, progress: ProgressUpdate) -> None:
+    if progress.checkpoint is not None:
+        _store_checkpoint(session, job, progress.checkpoint)
+    append_events(session, job.id, progress.events)
+    job.progress_timesteps = progress.timesteps
+    job.progress_episodes = progress.episodes
+    if progress.steps_per_second is not None:
+        job.steps_per_second = progress.steps_per_second
+    job.progress_updated_at = utcnow()
+    for key, value in progress.result.items():
+        setattr(job, key, value)
 
 
 def save_checkpoint(db: Database, claim: Claim, checkpoint: NewCheckpoint) -> Checkpoint:
@@ -191,12 +204,14 @@ def _store_checkpoint(session: Session, job: Job, new: NewCheckpoint) -> Checkpo
 
 
 def finish_job(db: Database, claim: Claim, status: JobStatus, *, error_code: str | None = None,
-               error_message: str | None = None, pending: list[NewEvent] | None = None) -> None:
-    """Move the job to a terminal status (or back to queued), with the terminal status event last."""
+               error_message: str | None = None, progress: ProgressUpdate | None = None) -> None:
+    """Move the job to a terminal status (or back to queued), after its last ``progress``, with the
+    status event last: one transaction, so followers get the last metrics and the end in one read."""
     with db.write() as session:
         job = _held_job(session, claim)
         check_transition(job.status, status)
-        append_events(session, job.id, pending or [])
+        if progress is not None:
+            _write_progress(session, job, progress)
         job.status = status
         job.lease_token = None
         job.lease_expires_at = None

@@ -13,7 +13,7 @@ import numpy as np
 from rltrain._checkpoint import write_checkpoint
 from rltrain_service.db.engine import Database
 from rltrain_service.jobs.events import NewEvent
-from rltrain_service.jobs.queue import Claim, NewCheckpoint, record_progress, save_checkpoint
+from rltrain_service.jobs.queue import Claim, NewCheckpoint, ProgressUpdate, record_progress, save_checkpoint
 
 MAX_BATCH = 500
 
@@ -71,6 +71,11 @@ class JobHooks:
 
     def flush(self) -> None:
         """Write the buffered metrics, a waiting best checkpoint and the job's progress, in one transaction."""
+        record_progress(self.db, self.claim, self.take_progress())
+
+    def take_progress(self) -> ProgressUpdate:
+        """What the next write should carry: the buffered events, a waiting best checkpoint and the job's
+        progress. The worker hands the last one to the transaction that ends the job."""
         now = time.monotonic()
         mark_time, mark_steps = self._rate_mark
         if now - mark_time >= 0.5 or (self.steps_per_second is None and now > mark_time):
@@ -78,11 +83,12 @@ class JobHooks:
             self._rate_mark = (now, self.timesteps)
         if self._recent:
             self.result["mean_return_last_100"] = sum(self._recent) / len(self._recent)
-        record_progress(self.db, self.claim, self.pending, self.timesteps, self.episodes, self.steps_per_second,
-                        self.result, checkpoint=self._best)
+        progress = ProgressUpdate(self.pending, self.timesteps, self.episodes, self.steps_per_second, dict(self.result),
+                            checkpoint=self._best)
         self._best = None
         self.pending = []
         self._last_flush = now
+        return progress
 
     def checkpoint(self, kind: str, timestep: int, episode: int, eval_return: float | None,
                    tensors: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
@@ -104,9 +110,3 @@ class JobHooks:
         if self._best is not None:
             best, self._best = self._best, None
             save_checkpoint(self.db, self.claim, best)
-
-    def take_pending(self) -> list[NewEvent]:
-        """The events not yet written, for the transaction that ends the job (a waiting best goes first)."""
-        self._write_best()
-        pending, self.pending = self.pending, []
-        return pending

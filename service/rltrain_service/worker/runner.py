@@ -13,7 +13,7 @@ import socket
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from rltrain_service.agents.trainer import run_training
@@ -75,11 +75,11 @@ class Worker:
     """Runs jobs one after another until ``shutdown`` is set."""
 
     def __init__(self, settings: Settings, shutdown: threading.Event | None = None, name: str | None = None,
-                 wakeup: Any = None, on_commit: Callable[[], None] | None = None):
+                 wakeup: Any = None, on_commit: Callable[[Mapping[str, int]], None] | None = None):
         self.settings = settings
         self.wakeup = wakeup  # an Event-like object set when a job is queued, or None: poll only
-        # on_commit: called after each write (``serve`` passes a CommitNotifier, so the API sends new
-        # events without waiting for its next poll)
+        # on_commit: called after each write that appended events (``serve`` passes a CommitNotifier, so
+        # the API sends them at once)
         self.db = Database(settings.resolved_database_url(), on_commit=on_commit)
         self.shutdown = shutdown or threading.Event()
         self.worker_id = name or f"{socket.gethostname()}:{os.getpid()}"
@@ -137,7 +137,6 @@ class Worker:
             result = run_training(training_config(job), hooks, resume[1:] if resume else None)
             hooks.result.update(solved=result.solved, mean_return_last_100=result.mean_return_last_100)
             hooks.timesteps, hooks.episodes = result.timesteps, result.episodes
-            hooks.flush()
         except LeaseLost:
             raise
         except Exception as exc:
@@ -146,23 +145,26 @@ class Worker:
             message = f"{type(exc).__name__}: {exc}"
             log.error("job %s failed: %s\n%s", claim.job_id, message, traceback.format_exc())
             finish_job(self.db, claim, JobStatus.FAILED, error_code="training_error", error_message=message,
-                       pending=hooks.take_pending())
+                       progress=hooks.take_progress())
             return
         finally:
             beat.finished.set()
             beat.join()
         if hooks.stop_reason == "lease_lost":
             raise LeaseLost(claim.job_id)
+        # The last metrics and progress go into the transaction that ends the job.
+        progress = hooks.take_progress()
         if not result.stopped:
-            finish_job(self.db, claim, JobStatus.SUCCEEDED)
+            finish_job(self.db, claim, JobStatus.SUCCEEDED, progress=progress)
         elif hooks.stop_reason == "cancel":
-            finish_job(self.db, claim, JobStatus.CANCELLED)
+            finish_job(self.db, claim, JobStatus.CANCELLED, progress=progress)
         elif hooks.stop_reason == "pause":
-            finish_job(self.db, claim, JobStatus.PAUSED)
+            finish_job(self.db, claim, JobStatus.PAUSED, progress=progress)
         elif hooks.stop_reason == "timeout":
             finish_job(self.db, claim, JobStatus.FAILED, error_code="timeout",
-                       error_message=f"training ran past its time limit of {job.time_limit_seconds} s")
+                       error_message=f"training ran past its time limit of {job.time_limit_seconds} s",
+                       progress=progress)
         else:
             # Shutting down: the trainer saved a checkpoint; the job goes back to the queue at once and the
             # next worker resumes from it.
-            finish_job(self.db, claim, JobStatus.QUEUED)
+            finish_job(self.db, claim, JobStatus.QUEUED, progress=progress)
