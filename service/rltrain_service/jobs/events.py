@@ -37,7 +37,7 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
     now = utcnow()
     # One executemany of plain rows: the ORM's unit of work would cost ~10x more per event, and workers
     # write events from the training thread.
-    session.execute(insert(Event), [
+    session.execute(insert(Event.__table__), [
         {"job_id": job_id, "seq": first + i, "type": e.type, "kind": e.kind, "timestep": e.timestep,
          "episode": e.episode, "time": e.time or now, "data": to_jsonable_python(e.data)}
         for i, e in enumerate(events)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
@@ -123,14 +123,37 @@ class HeartbeatReply:
 
 def heartbeat(db: Database, claim: Claim, lease_seconds: float, running_seconds: float | None = None) -> HeartbeatReply:
     """Extend the lease (and record the job's training time so far); say what the job's owner asked for."""
+    now = utcnow()
+    values: dict[str, Any] = {"heartbeat_at": now, "lease_expires_at": now + timedelta(seconds=lease_seconds)}
+    if running_seconds is not None:
+        values["running_seconds"] = running_seconds
     with db.write() as session:
-        job = _held_job(session, claim)
-        now = utcnow()
-        job.heartbeat_at = now
-        job.lease_expires_at = now + timedelta(seconds=lease_seconds)
-        if running_seconds is not None:
-            job.running_seconds = running_seconds
-        return HeartbeatReply(job.cancel_requested, job.pause_requested, job.time_limit_seconds)
+        # One statement checks the lease, extends it and reads the owner's requests (two a second per
+        # running job: no ORM load of the row).
+        row = session.execute(
+            _update_held(claim).values(**values)
+            .returning(Job.cancel_requested, Job.pause_requested, Job.time_limit_seconds)
+        ).first()
+        if row is None:
+            raise LeaseLost(claim.job_id)
+        return HeartbeatReply(bool(row[0]), bool(row[1]), row[2])
+
+
+def _update_held(claim: Claim):
+    """UPDATE of the job's row that matches only while ``claim`` holds it."""
+    return update(Job.__table__).where(
+        Job.id == claim.job_id, Job.lease_token == claim.lease_token, Job.status == JobStatus.RUNNING
+    )
+
+
+def _check_held(session: Session, claim: Claim) -> None:
+    """Raise LeaseLost unless ``claim`` still holds the job; lock its row until the transaction ends."""
+    held = session.execute(
+        select(Job.pk).where(Job.id == claim.job_id, Job.lease_token == claim.lease_token,
+                             Job.status == JobStatus.RUNNING).with_for_update()
+    ).first()
+    if held is None:
+        raise LeaseLost(claim.job_id)
 
 
 @dataclass(frozen=True)
@@ -162,45 +185,52 @@ class ProgressUpdate:
 def record_progress(db: Database, claim: Claim, progress: ProgressUpdate) -> None:
     """Write a batch of events and the job's progress in one transaction."""
     with db.write() as session:
-        _write_progress(session, _held_job(session, claim), progress)
+        # The progress UPDATE is also the lease check, and comes first: on PostgreSQL it locks the row.
+        if session.execute(_update_held(claim).values(**_progress_values(progress))).rowcount != 1:
+            raise LeaseLost(claim.job_id)
+        _write_events(session, claim.job_id, progress)
 
 
-def _write_progress(session: Session, job: Job, progress: ProgressUpdate) -> None:
-    if progress.checkpoint is not None:
-        _store_checkpoint(session, job, progress.checkpoint)
-    append_events(session, job.id, progress.events)
-    job.progress_timesteps = progress.timesteps
-    job.progress_episodes = progress.episodes
+def _progress_values(progress: ProgressUpdate) -> dict[str, Any]:
+    values: dict[str, Any] = {"progress_timesteps": progress.timesteps, "progress_episodes": progress.episodes,
+                              "progress_updated_at": utcnow(), **progress.result}
     if progress.steps_per_second is not None:
-        job.steps_per_second = progress.steps_per_second
-    job.progress_updated_at = utcnow()
-    for key, value in progress.result.items():
-        setattr(job, key, value)
+        values["steps_per_second"] = progress.steps_per_second
+    return values
 
 
-def save_checkpoint(db: Database, claim: Claim, checkpoint: NewCheckpoint) -> Checkpoint:
-    """Store a checkpoint (with the metrics written before it) and prune old ones, atomically."""
+def _write_events(session: Session, job_id: str, progress: ProgressUpdate) -> None:
+    if progress.checkpoint is not None:
+        _store_checkpoint(session, job_id, progress.checkpoint)
+    append_events(session, job_id, progress.events)
+
+
+def save_checkpoint(db: Database, claim: Claim, checkpoint: NewCheckpoint) -> dict[str, Any]:
+    """Store a checkpoint (with the metrics written before it) and prune old ones, atomically; return
+    its public view."""
     with db.write() as session:
-        return _store_checkpoint(session, _held_job(session, claim), checkpoint)
+        _check_held(session, claim)
+        return _store_checkpoint(session, claim.job_id, checkpoint)
 
 
-def _store_checkpoint(session: Session, job: Job, new: NewCheckpoint) -> Checkpoint:
+def _store_checkpoint(session: Session, job_id: str, new: NewCheckpoint) -> dict[str, Any]:
     """Kept: the ``keep_last`` newest periodic checkpoints, the newest best, and every final."""
     if new.kind in ("periodic", "best"):
         keep = new.keep_last if new.kind == "periodic" else 1
         # Before the new one is added: of the stored ones, all but the newest keep - 1 go.
-        stale = (select(Checkpoint.pk).where(Checkpoint.job_id == job.id, Checkpoint.kind == new.kind)
+        stale = (select(Checkpoint.pk).where(Checkpoint.job_id == job_id, Checkpoint.kind == new.kind)
                  .order_by(Checkpoint.pk.desc()).offset(keep - 1))
-        session.execute(delete(Checkpoint).where(Checkpoint.pk.in_(stale.scalar_subquery())))
-    checkpoint = Checkpoint(
-        id=f"ckpt_{secrets.token_hex(8)}", job_id=job.id, kind=new.kind, timestep=new.timestep,
-        episode=new.episode, eval_return=new.eval_return, sha256=hashlib.sha256(new.payload).hexdigest(),
-        size_bytes=len(new.payload), created_at=utcnow(), payload=new.payload,
-    )
-    session.add(checkpoint)
+        session.execute(delete(Checkpoint.__table__).where(Checkpoint.pk.in_(stale.scalar_subquery())))
+    row = {
+        "id": f"ckpt_{secrets.token_hex(8)}", "job_id": job_id, "kind": new.kind, "timestep": new.timestep,
+        "episode": new.episode, "eval_return": new.eval_return, "sha256": hashlib.sha256(new.payload).hexdigest(),
+        "size_bytes": len(new.payload), "created_at": utcnow(),
+    }
+    session.execute(insert(Checkpoint.__table__), [{**row, "payload": new.payload}])
+    public = checkpoint_public(Checkpoint(**row))
     # The metrics written before it, then the checkpoint event, in one insert.
-    append_events(session, job.id, [*new.pending, NewEvent("checkpoint", checkpoint_public(checkpoint))])
-    return checkpoint
+    append_events(session, job_id, [*new.pending, NewEvent("checkpoint", public)])
+    return public
 
 
 def finish_job(db: Database, claim: Claim, status: JobStatus, *, error_code: str | None = None,
@@ -211,7 +241,9 @@ def finish_job(db: Database, claim: Claim, status: JobStatus, *, error_code: str
         job = _held_job(session, claim)
         check_transition(job.status, status)
         if progress is not None:
-            _write_progress(session, job, progress)
+            for key, value in _progress_values(progress).items():
+                setattr(job, key, value)
+            _write_events(session, job.id, progress)
         job.status = status
         job.lease_token = None
         job.lease_expires_at = None
