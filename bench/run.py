@@ -135,8 +135,12 @@ def service_report(seeds: list[int], repeats: int) -> list[str]:
                 service.append(S.through_service(running, seed))
                 local.append(S.in_process(seed))
                 print(f"service seed {seed} ({rep + 1}/{repeats}): {service[-1][0]:.2f} s vs "
-                      f"in-process {local[-1]:.2f} s", flush=True)
-    ratios = [s[0] / x for s, x in zip(service, local, strict=True)]
+                      f"in-process {local[-1][0]:.2f} s", flush=True)
+    ratios = [s[0] / x[0] for s, x in zip(service, local, strict=True)]
+    # CPU seconds of the worker process against those of the in-process run: the worker's own extra work
+    # (database writes, checkpoints, heartbeats), which the machine's drifting speed disturbs far less
+    # than it does wall time.
+    cpu_ratios = [s[2]["workers"] / x[1] for s, x in zip(service, local, strict=True)]
     cpu = {name: statistics.median(s[2][name] for s in service) for name in service[0][2]}
     lines += [
         "",
@@ -146,10 +150,12 @@ def service_report(seeds: list[int], repeats: int) -> list[str]:
         " alternating:",
         "",
         f"- service: {', '.join(fmt(s[0], 2) for s in service)}; "
-        f"in-process: {', '.join(fmt(x, 2) for x in local)}.",
+        f"in-process: {', '.join(fmt(x[0], 2) for x in local)}.",
         f"- ratio per run: {', '.join(fmt(r, 3) for r in ratios)}; median {fmt(statistics.median(ratios), 3)}; "
         f"sum of service seconds / sum of in-process seconds "
-        f"{fmt(sum(s[0] for s in service) / sum(local), 3)}.",
+        f"{fmt(sum(s[0] for s in service) / sum(x[0] for x in local), 3)}.",
+        f"- CPU seconds, worker process / in-process run, per run: {', '.join(fmt(r, 3) for r in cpu_ratios)}; "
+        f"median {fmt(statistics.median(cpu_ratios), 3)}.",
         f"- every subscriber saw at least {min(s[1] for s in service)} events; CPU seconds per job (median): "
         + ", ".join(f"{name} {fmt(value, 2)}" for name, value in cpu.items()) + ".",
     ]

@@ -136,7 +136,8 @@ def through_service(service: RunningService, seed: int,
     return elapsed, min(counts) if counts else 0, cpu
 
 
-def in_process(seed: int, budget: int = 100_000) -> float:
-    started = time.perf_counter()
+def in_process(seed: int, budget: int = 100_000) -> tuple[float, float]:
+    """Wall seconds and CPU seconds of the same job trained in this process."""
+    started, cpu = time.perf_counter(), time.process_time()
     ours("ppo", seed, budget)
-    return time.perf_counter() - started
+    return time.perf_counter() - started, time.process_time() - cpu
