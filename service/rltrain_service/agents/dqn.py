@@ -69,9 +69,10 @@ class DQN(Agent):
     observation_spaces = ("Box", "Discrete")
     action_spaces = ("Discrete",)
     env_defaults = {
-        # The RL Zoo's CartPole settings with a 128x128 network and half the gradient steps: every seed
-        # of the sweep solved within 100k steps, in about 60% of the time (see docs/benchmarks.md).
-        "CartPole-v1": {"hidden_sizes": [128, 128], "gradient_steps": 64},
+        # The RL Zoo's CartPole settings with a 128x128 network, half the gradient steps and a step size of
+        # 1e-3 instead of 2.3e-3: seeds 0-39 all solved within 100k steps (median about 50k); with 2.3e-3,
+        # one seed in twenty did not, on either of two machines (see docs/benchmarks.md).
+        "CartPole-v1": {"hidden_sizes": [128, 128], "gradient_steps": 64, "learning_rate": 1e-3},
     }
     hp: DQNHyperparameters
 
