@@ -70,8 +70,8 @@ class DQN(Agent):
     action_spaces = ("Discrete",)
     env_defaults = {
         # The RL Zoo's CartPole settings with a 128x128 network, half the gradient steps and a step size of
-        # 1e-3 instead of 2.3e-3: seeds 0-39 all solved within 100k steps (median about 50k); with 2.3e-3,
-        # one seed in twenty did not, on either of two machines (see docs/benchmarks.md).
+        # 1e-3 instead of 2.3e-3: seeds 0-39 all solved within 100k steps (median about 50k); with 2.3e-3
+        # seed 15 did not (best 286), nor seed 3 on another machine (see docs/benchmarks.md).
         "CartPole-v1": {"hidden_sizes": [128, 128], "gradient_steps": 64, "learning_rate": 1e-3},
     }
     hp: DQNHyperparameters
