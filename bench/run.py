@@ -50,7 +50,8 @@ def main() -> None:
         f"# Benchmarks ({dt.date.today().isoformat()})",
         "",
         f"Machine: {machine()}. Command: `python -m bench.run --seeds {args.seeds}"
-        + (f" --service-only --service-repeats {args.service_repeats}" if args.service_only else "") + "`.",
+        + (" --service-only" if args.service_only else "")
+        + (f" --service-repeats {args.service_repeats}" if args.service_repeats != 3 else "") + "`.",
         "",
     ]
     if not args.service_only:
