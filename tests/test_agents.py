@@ -167,3 +167,38 @@ def test_q_learning_binned_cartpole_reaches_a_100_episode_mean_of_475():
     returns = np.array([m[3]["return"] for m in hooks.of_kind("episode")])
     means = np.convolve(returns, np.ones(100) / 100, mode="valid")
     assert means.max() >= 475.0, means.max()
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.05, 100.0])  # clipping bites / does not
+def test_the_fast_clipped_adam_step_matches_torchs_bit_for_bit(max_grad_norm):
+    from rltrain_service.agents.common import adam, clipped_adam_step
+
+    def net():
+        torch.manual_seed(0)
+        return torch.nn.Sequential(torch.nn.Linear(4, 32), torch.nn.Tanh(), torch.nn.Linear(32, 2))
+
+    ours, reference = net(), net()
+    opt_ours, opt_ref = adam(ours.parameters(), lr=2e-3, eps=1e-5), adam(reference.parameters(), lr=2e-3, eps=1e-5)
+    params_ours, params_ref = list(ours.parameters()), list(reference.parameters())
+    torch_path = []
+    step_with_torch = opt_ours.step
+    opt_ours.step = lambda: torch_path.append(1) or step_with_torch()
+    generator = torch.Generator().manual_seed(1)
+    for step in range(20):
+        x, y = torch.randn(64, 4, generator=generator), torch.randn(64, 2, generator=generator)
+        for model, opt in ((ours, opt_ours), (reference, opt_ref)):
+            opt.zero_grad()
+            ((model(x) - y) ** 2).mean().backward()
+        for opt in (opt_ours, opt_ref):
+            for group in opt.param_groups:
+                group["lr"] = 2e-3 * (1 - step / 20)  # annealed, as PPO does
+        clipped_adam_step(opt_ours, params_ours, max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(params_ref, max_grad_norm, foreach=True)
+        opt_ref.step()
+        for a, b in zip(params_ours, params_ref, strict=True):
+            assert torch.equal(a, b), step
+    assert len(torch_path) == 1  # only the first step, which creates the optimizer's state
+    state_ours, state_ref = opt_ours.state_dict()["state"], opt_ref.state_dict()["state"]
+    for key in state_ref:
+        for name in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(state_ours[key][name], state_ref[key][name])

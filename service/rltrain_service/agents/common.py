@@ -63,6 +63,38 @@ def adam(params, lr: float, eps: float = 1e-8):
         return torch.optim.Adam(params, lr=lr, eps=eps)
 
 
+def clipped_adam_step(optimizer, params: list, max_grad_norm: float) -> None:
+    """``clip_grad_norm_(params, max_grad_norm)`` then ``optimizer.step()``, with the same result.
+
+    PPO takes a step for every minibatch of 256, and on small networks torch's Python around the fused
+    Adam kernel costs more than the kernel: about 0.18 ms a step against 0.08 ms for the same kernel
+    called here on the optimizer's own state (so checkpoints and ``state_dict`` do not change).
+    ``tests/test_agents.py`` checks the two paths agree bit for bit. Anything else (no state yet, several
+    parameter groups, another optimizer or Adam option, a torch without the kernel) takes torch's path.
+    """
+    import torch
+
+    group = optimizer.param_groups[0]
+    states = [optimizer.state.get(p) for p in params]
+    kernel = getattr(torch, "_fused_adam_", None)
+    if (kernel is None or type(optimizer) is not torch.optim.Adam or len(optimizer.param_groups) != 1
+            or not group.get("fused") or group["amsgrad"] or group["maximize"] or group["weight_decay"]
+            or group.get("decoupled_weight_decay") or not all(states)
+            or any(p.grad is None for p in params) or len(group["params"]) != len(params)):
+        torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
+        optimizer.step()
+        return
+    grads = [p.grad for p in params]
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    torch._foreach_mul_(grads, torch.clamp(max_grad_norm / (total + 1e-6), max=1.0))
+    steps = [state["step"] for state in states]
+    torch._foreach_add_(steps, 1)
+    beta1, beta2 = group["betas"]
+    kernel(params, grads, [state["exp_avg"] for state in states], [state["exp_avg_sq"] for state in states], [],
+           steps, amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"],
+           maximize=False, grad_scale=None, found_inf=None)
+
+
 def flat_obs_dim(space: gym.Space) -> int:
     """Input width of a network for this observation space (Discrete is one-hot encoded)."""
     if isinstance(space, spaces.Discrete):

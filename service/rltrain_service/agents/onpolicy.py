@@ -23,7 +23,14 @@ from torch.distributions import Categorical, Normal
 
 from rltrain_service.agents import backprop
 from rltrain_service.agents.base import Agent, TrainingContext
-from rltrain_service.agents.common import HiddenSizes, Hyperparameters, adam, encode_observations, flat_obs_dim
+from rltrain_service.agents.common import (
+    HiddenSizes,
+    Hyperparameters,
+    adam,
+    clipped_adam_step,
+    encode_observations,
+    flat_obs_dim,
+)
 from rltrain_service.agents.networks import export_mlp, import_mlp, mlp
 
 
@@ -189,8 +196,7 @@ class ActorCriticAgent(Agent):
         """One optimizer step on ``loss``, with the gradient's global norm clipped to ``max_grad_norm``."""
         self.optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.parameters, self.hp.max_grad_norm, foreach=True)
-        self.optimizer.step()
+        clipped_adam_step(self.optimizer, self.parameters, self.hp.max_grad_norm)
 
     def set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:

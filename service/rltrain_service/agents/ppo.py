@@ -20,6 +20,7 @@ from pydantic import Field
 
 from rltrain_service.agents import backprop
 from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.common import clipped_adam_step
 from rltrain_service.agents.onpolicy import ActorCriticAgent, ActorCriticHyperparameters, VectorCollector
 from rltrain_service.envs.catalog import make_vec_env
 
@@ -100,8 +101,7 @@ class PPO(ActorCriticAgent):
                 epoch_stats.append(self._minibatch_gradients(
                     rollout.observations[mb], rollout.actions[mb], rollout.log_probs[mb],
                     rollout.advantages[mb], rollout.returns[mb], rollout.values[mb], clip))
-                torch.nn.utils.clip_grad_norm_(self.parameters, hp.max_grad_norm, foreach=True)
-                self.optimizer.step()
+                clipped_adam_step(self.optimizer, self.parameters, hp.max_grad_norm)
             stats += epoch_stats
             if hp.target_kl is not None and float(torch.stack(epoch_stats)[:, 3].mean()) > hp.target_kl:
                 break
