@@ -139,8 +139,8 @@ def service_report(seeds: list[int], repeats: int) -> list[str]:
                       f"in-process {local[-1][0]:.2f} s", flush=True)
     ratios = [s[0] / x[0] for s, x in zip(service, local, strict=True)]
     # CPU seconds of the worker process against those of the in-process run: the worker's own extra work
-    # (database writes, checkpoints, heartbeats), which the machine's drifting speed disturbs far less
-    # than it does wall time.
+    # (database writes, checkpoints, heartbeats) without the waiting. On a VM whose speed drifts this
+    # scatters about as much as wall time does (docs/benchmarks.md).
     cpu_ratios = [s[2]["workers"] / x[1] for s, x in zip(service, local, strict=True)]
     cpu = {name: statistics.median(s[2][name] for s in service) for name in service[0][2]}
     lines += [

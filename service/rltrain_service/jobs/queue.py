@@ -97,11 +97,14 @@ def claim_next_job(db: Database, worker_id: str, lease_seconds: float) -> Claim 
         return Claim(job.id, job.lease_token, job.attempts)
 
 
+def _held_by(claim: Claim) -> tuple:
+    """The WHERE clause that matches the job's row only while ``claim`` holds it."""
+    return Job.id == claim.job_id, Job.lease_token == claim.lease_token, Job.status == JobStatus.RUNNING
+
+
 def _held_job(session, claim: Claim) -> Job:
-    job = session.scalars(
-        select(Job).where(Job.id == claim.job_id, Job.lease_token == claim.lease_token).with_for_update()
-    ).first()
-    if job is None or job.status != JobStatus.RUNNING:
+    job = session.scalars(select(Job).where(*_held_by(claim)).with_for_update()).first()
+    if job is None:
         raise LeaseLost(claim.job_id)
     return job
 
@@ -141,18 +144,12 @@ def heartbeat(db: Database, claim: Claim, lease_seconds: float, running_seconds:
 
 def _update_held(claim: Claim):
     """UPDATE of the job's row that matches only while ``claim`` holds it."""
-    return update(Job.__table__).where(
-        Job.id == claim.job_id, Job.lease_token == claim.lease_token, Job.status == JobStatus.RUNNING
-    )
+    return update(Job.__table__).where(*_held_by(claim))
 
 
 def _check_held(session: Session, claim: Claim) -> None:
     """Raise LeaseLost unless ``claim`` still holds the job; lock its row until the transaction ends."""
-    held = session.execute(
-        select(Job.pk).where(Job.id == claim.job_id, Job.lease_token == claim.lease_token,
-                             Job.status == JobStatus.RUNNING).with_for_update()
-    ).first()
-    if held is None:
+    if session.execute(select(Job.pk).where(*_held_by(claim)).with_for_update()).first() is None:
         raise LeaseLost(claim.job_id)
 
 

@@ -83,8 +83,8 @@ class JobHooks:
             self._rate_mark = (now, self.timesteps)
         if self._recent:
             self.result["mean_return_last_100"] = sum(self._recent) / len(self._recent)
-        progress = ProgressUpdate(self.pending, self.timesteps, self.episodes, self.steps_per_second, dict(self.result),
-                            checkpoint=self._best)
+        progress = ProgressUpdate(self.pending, self.timesteps, self.episodes, self.steps_per_second,
+                                  dict(self.result), checkpoint=self._best)
         self._best = None
         self.pending = []
         self._last_flush = now

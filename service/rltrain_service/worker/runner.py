@@ -152,19 +152,20 @@ class Worker:
             beat.join()
         if hooks.stop_reason == "lease_lost":
             raise LeaseLost(claim.job_id)
-        # The last metrics and progress go into the transaction that ends the job.
-        progress = hooks.take_progress()
+        error_code = error_message = None
         if not result.stopped:
-            finish_job(self.db, claim, JobStatus.SUCCEEDED, progress=progress)
+            status = JobStatus.SUCCEEDED
         elif hooks.stop_reason == "cancel":
-            finish_job(self.db, claim, JobStatus.CANCELLED, progress=progress)
+            status = JobStatus.CANCELLED
         elif hooks.stop_reason == "pause":
-            finish_job(self.db, claim, JobStatus.PAUSED, progress=progress)
+            status = JobStatus.PAUSED
         elif hooks.stop_reason == "timeout":
-            finish_job(self.db, claim, JobStatus.FAILED, error_code="timeout",
-                       error_message=f"training ran past its time limit of {job.time_limit_seconds} s",
-                       progress=progress)
+            status, error_code = JobStatus.FAILED, "timeout"
+            error_message = f"training ran past its time limit of {job.time_limit_seconds} s"
         else:
             # Shutting down: the trainer saved a checkpoint; the job goes back to the queue at once and the
             # next worker resumes from it.
-            finish_job(self.db, claim, JobStatus.QUEUED, progress=progress)
+            status = JobStatus.QUEUED
+        # The last metrics and progress go into the transaction that ends the job.
+        finish_job(self.db, claim, status, error_code=error_code, error_message=error_message,
+                   progress=hooks.take_progress())
