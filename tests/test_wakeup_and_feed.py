@@ -219,6 +219,28 @@ def test_a_commit_in_a_worker_process_wakes_the_feed_before_its_next_poll(db):
     asyncio.run(scenario())
 
 
+def test_a_commit_signalled_while_a_socket_reads_its_page_is_not_lost(db):
+    # The socket has joined and is reading its page when the worker's line arrives; only then does it
+    # wait. The database never shows the new seq here, so only the remembered signal can wake it, and
+    # the poller's next tick is a minute away (CI once waited out a 30 s poll in exactly this gap).
+    job = add_job(db)
+    seen = get_job(db, job.id).last_seq
+    feed = EventFeed(db, interval=60.0)
+
+    async def scenario():
+        other = asyncio.create_task(feed.wait_past("job_keeps_the_poller_asleep", 0, asyncio.Event()))
+        await asyncio.sleep(0.05)  # the poller has run its first read and sleeps
+        feed.join(job.id)
+        feed.advance(job.id, seen + 1)  # no socket of this job is waiting yet
+        await asyncio.wait_for(feed.wait_past(job.id, seen, asyncio.Event()), timeout=5)
+        feed.leave(job.id)
+        assert job.id not in feed._latest  # forgotten with its last follower
+        other.cancel()
+        await feed.close()
+
+    asyncio.run(scenario())
+
+
 def test_a_worker_never_blocks_on_a_full_commit_pipe():
     signal = CommitSignal(mp.get_context("spawn"))
     notify = CommitNotifier(signal.sender)

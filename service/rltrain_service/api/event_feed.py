@@ -46,7 +46,10 @@ class EventFeed:
     def __init__(self, db: Database, interval: float):
         self.db = db
         self.interval = interval
-        self._latest: dict[str, int] = {}  # job id -> last_seq seen by the poller
+        # job id -> the last seq the poller or a worker's signal reported, kept while a socket follows
+        # the job (not only while one waits): a signal that lands between a socket's read of its page
+        # and its wait is not lost.
+        self._latest: dict[str, int] = {}
         self._waiters: dict[str, set[asyncio.Event]] = {}
         self._poller: asyncio.Task | None = None
         self._pages: dict[str, OrderedDict[int, asyncio.Future]] = {}
@@ -62,6 +65,8 @@ class EventFeed:
         else:
             self._followers.pop(job_id, None)
             self._pages.pop(job_id, None)
+            if job_id not in self._waiters:
+                self._latest.pop(job_id, None)
 
     async def page(self, job_id: str, after: int,
                    fetch: Callable[[], Awaitable[list[EncodedEvent]]]) -> list[EncodedEvent]:
@@ -104,11 +109,12 @@ class EventFeed:
             waiters.discard(woken)
             if not waiters:
                 self._waiters.pop(job_id, None)
-                self._latest.pop(job_id, None)
+                if job_id not in self._followers:
+                    self._latest.pop(job_id, None)
 
     def advance(self, job_id: str, last_seq: int) -> None:
         """A local worker has committed the job's events up to ``last_seq``: wake its sockets now."""
-        if job_id in self._waiters:
+        if job_id in self._followers or job_id in self._waiters:
             self._moved(job_id, last_seq)
 
     def _moved(self, job_id: str, seq: int) -> None:

@@ -46,7 +46,11 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     def request_shutdown(*_: object) -> None:
         shutdown.set()
         if wakeup is not None:
-            wakeup.set()  # end an idle wait now
+            # End an idle wait now, from another thread: the handler runs on the main thread, which is
+            # usually inside ``wakeup.wait()``, and a multiprocessing Event's set() blocks until every
+            # waiter has woken, so calling it here would wait for itself (the pool then killed the
+            # worker after 25 s).
+            threading.Thread(target=wakeup.set, name="wake-on-shutdown", daemon=True).start()
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, request_shutdown)

@@ -1,0 +1,31 @@
+"""The pool of worker processes that ``rltrain serve`` runs: they take jobs and stop cleanly when asked."""
+
+from __future__ import annotations
+
+import time
+
+from rltrain_service.jobs.status import JobStatus
+from rltrain_service.jobs.store import get_job
+from rltrain_service.worker.processes import WorkerPool
+
+from .factories import add_job
+
+
+def test_idle_workers_stop_at_once_when_asked(settings, db):
+    # A minute's poll: an idle worker sits in its wait for the wake-up event when the stop comes.
+    pool = WorkerPool(settings.model_copy(update={"poll_interval": 60.0, "warm_up": False}), count=2)
+    pool.start()
+    try:
+        job = add_job(db, total_episodes=1)
+        pool.job_queued()
+        deadline = time.monotonic() + 60
+        while get_job(db, job.id).status != JobStatus.SUCCEEDED:
+            assert time.monotonic() < deadline, "the pool's workers did not run the job"
+            time.sleep(0.05)
+        time.sleep(0.5)  # both workers are back in their wait
+    finally:
+        started = time.monotonic()
+        pool.stop(timeout=20)
+        took = time.monotonic() - started
+    assert [p.exitcode for p in pool._processes] == [0, 0]  # they exited themselves, not killed
+    assert took < 10
