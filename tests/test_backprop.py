@@ -10,7 +10,7 @@ from torch.distributions import Categorical, Normal
 
 from rltrain_service.agents import backprop
 from rltrain_service.agents.networks import mlp
-from rltrain_service.agents.ppo import PPO, PPOHyperparameters
+from rltrain_service.agents.ppo import PPO, PPOHyperparameters, update_stats
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
@@ -84,11 +84,48 @@ def test_ppo_minibatch_gradients_match_autograd(env_id, options):
     for p in agent.parameters:
         p.grad = None
 
-    stats = agent._minibatch_gradients(*batch)
+    terms = agent._minibatch_gradients(*batch)
     for got, want in zip((p.grad for p in agent.parameters), expected, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(stats[:3].numpy(), [float(v.detach()) for v in parts], rtol=1e-5, atol=1e-6)
+    stats = update_stats([terms], clip)
+    np.testing.assert_allclose([stats["pg_loss"], stats["v_loss"], stats["entropy"]],
+                               [float(v.detach()) for v in parts], rtol=1e-5, atol=1e-6)
     with torch.no_grad():
-        ratio = (model.log_prob(model.distribution(obs), actions) - old_log_probs).exp()
-    assert 0.0 < float(stats[4]) < 1.0  # the test covers both branches of the clip
-    assert float(stats[4]) == pytest.approx(float(((ratio - 1).abs() > clip).float().mean()))
+        log_ratio = model.log_prob(model.distribution(obs), actions) - old_log_probs
+    ratio = log_ratio.exp()
+    assert 0.0 < stats["clip_frac"] < 1.0  # the test covers both branches of the clip
+    assert stats["clip_frac"] == pytest.approx(float(((ratio - 1).abs() > clip).float().mean()))
+    assert stats["approx_kl"] == pytest.approx(float(((ratio - 1) - log_ratio).mean()), rel=1e-5)
+
+
+def test_update_stats_are_means_over_every_sample_of_every_minibatch():
+    env = gym.make("CartPole-v1")
+    agent = PPO(env.observation_space, env.action_space, PPOHyperparameters(), seed=0)
+    torch.manual_seed(2)
+    batches = []
+    for n in (64, 37):  # a full minibatch and a short last one
+        obs = torch.randn(n, 4)
+        with torch.no_grad():
+            actions, log_probs, values = agent.model.sample(obs)
+        batches.append((obs, actions, log_probs + 0.3 * torch.randn(n), torch.randn(n), torch.randn(n), values, 0.2))
+    terms = [agent._minibatch_gradients(*batch) for batch in batches]
+    stats = update_stats(terms, 0.2)
+    joined = [torch.cat(parts) for parts in zip(*(b[:6] for b in batches), strict=True)]
+    with torch.no_grad():
+        parts = reference_terms_per_sample(agent, *joined, sizes=[b[0].shape[0] for b in batches])
+    for name, values in parts.items():
+        assert stats[name] == pytest.approx(float(values.mean()), rel=1e-5, abs=1e-7), name
+
+
+def reference_terms_per_sample(agent: PPO, obs, actions, old_log_probs, advantages, returns, old_values, sizes):
+    """Per-sample loss terms (discrete actions), advantages normalised within each minibatch of ``sizes``."""
+    model = agent.model
+    dist = Categorical(logits=model.actor(obs))
+    log_ratio = dist.log_prob(actions) - old_log_probs
+    ratio = log_ratio.exp()
+    normalised = torch.cat([(a - a.mean()) / (a.std() + 1e-8) for a in advantages.split(sizes)])
+    clip = 0.2
+    pg = torch.max(-normalised * ratio, -normalised * torch.clamp(ratio, 1 - clip, 1 + clip))
+    return {"pg_loss": pg, "v_loss": (model.critic(obs).squeeze(-1) - returns) ** 2,
+                  "entropy": dist.entropy(), "approx_kl": (ratio - 1) - log_ratio,
+                  "clip_frac": ((ratio - 1).abs() > clip).float()}

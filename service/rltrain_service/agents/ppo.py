@@ -14,6 +14,7 @@ early stop of the epochs once the approximate KL passes ``target_kl``.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from pydantic import Field
@@ -89,33 +90,41 @@ class PPO(ActorCriticAgent):
         envs.close()
 
     def _update(self, rollout, clip: float, generator: torch.Generator) -> dict[str, float]:
-        hp = self.hp
+        hp, model = self.hp, self.model
         index = torch.nonzero(rollout.valid).squeeze(1)  # autoreset steps are not transitions
         n = index.numel()
-        stats: list[torch.Tensor] = []
+        # Gathered once per minibatch, in one op: the four per-sample numbers, as contiguous rows.
+        per_sample = torch.stack([rollout.log_probs, rollout.advantages, rollout.returns, rollout.values])
+        one_hot = None
+        if not model.continuous:
+            one_hot = torch.zeros(rollout.actions.shape[0], model.action_space.n)
+            one_hot.scatter_(1, rollout.actions.unsqueeze(1), 1.0)
+        terms: list[MinibatchTerms] = []
         for _ in range(hp.n_epochs):
             order = index[torch.randperm(n, generator=generator)]
-            epoch_stats = []
+            epoch_terms = []
             for start in range(0, n, hp.batch_size):
                 mb = order[start : start + hp.batch_size]
-                epoch_stats.append(self._minibatch_gradients(
-                    rollout.observations[mb], rollout.actions[mb], rollout.log_probs[mb],
-                    rollout.advantages[mb], rollout.returns[mb], rollout.values[mb], clip))
+                old_log_probs, advantages, returns, old_values = per_sample.index_select(1, mb).unbind(0)
+                epoch_terms.append(self._minibatch_gradients(
+                    rollout.observations[mb], rollout.actions[mb], old_log_probs, advantages, returns, old_values,
+                    clip, None if one_hot is None else one_hot[mb]))
                 clipped_adam_step(self.optimizer, self.parameters, hp.max_grad_norm)
-            stats += epoch_stats
-            if hp.target_kl is not None and float(torch.stack(epoch_stats)[:, 3].mean()) > hp.target_kl:
+            terms += epoch_terms
+            if hp.target_kl is not None and float(approx_kl(epoch_terms)) > hp.target_kl:
                 break
-        means = torch.stack(stats).mean(0).tolist()
-        return dict(zip(("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac"), means, strict=True))
+        return update_stats(terms, clip)
 
     @torch.no_grad()
     def _minibatch_gradients(self, obs, actions, old_log_probs, advantages, returns, old_values,
-                             clip: float) -> torch.Tensor:
+                             clip: float, one_hot: torch.Tensor | None = None) -> MinibatchTerms:
         """Set the parameters' ``.grad`` to the gradient of the PPO loss on one minibatch.
 
         The chain rule is written out (see ``backprop``); ``tests/test_backprop.py`` checks it against
-        autograd on the loss of this module's docstring. Returns (pg_loss, v_loss, entropy, approx_kl,
-        clip_frac) as one tensor.
+        autograd on the loss of this module's docstring. ``one_hot`` (discrete actions: the actions one-hot
+        encoded, which ``_update`` builds once per rollout) is computed here when not given. Returns the
+        per-sample terms the update's statistics are computed from (``update_stats``), once per update
+        rather than per minibatch.
         """
         hp, model = self.hp, self.model
         n = obs.shape[0]
@@ -126,20 +135,19 @@ class PPO(ActorCriticAgent):
             std = model.log_std.exp()
             z = (actions - out) / std  # the sampled noise, in units of std
             new_log_prob = (-0.5 * z * z - model.log_std - 0.5 * math.log(2 * math.pi)).sum(1)
-            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + model.log_std).sum()
+            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + model.log_std).sum().expand(n)
         else:
             log_p = torch.log_softmax(out, dim=1)
             p = log_p.exp()
             new_log_prob = log_p.gather(1, actions.unsqueeze(1)).squeeze(1)
-            entropy_each = -(p * log_p).sum(1)
-            entropy = entropy_each.mean()
+            entropy = (p, log_p)  # the entropy itself is only needed for the statistics, unless ent_coef
         log_ratio = new_log_prob - old_log_probs
         ratio = log_ratio.exp()
         if hp.normalize_advantage and n > 1:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        unclipped = -advantages * ratio
-        clipped = -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)
-        pg_loss = torch.maximum(unclipped, clipped).mean()
+        negative_advantages = -advantages
+        unclipped = negative_advantages * ratio
+        clipped = negative_advantages * torch.clamp(ratio, 1 - clip, 1 + clip)
         # d(pg_loss)/d(log pi(a|s)): where the clipped term is the larger one it is flat in the ratio.
         grad_log_prob = torch.where(unclipped >= clipped, unclipped, 0.0) / n
         if hp.clip_range_vf is not None:
@@ -149,7 +157,6 @@ class PPO(ActorCriticAgent):
         else:
             predicted, value_flows = values, None
         value_error = predicted - returns
-        v_loss = value_error.square().mean()
         grad_values = (2.0 * hp.vf_coef / n) * value_error
         if value_flows is not None:
             grad_values = grad_values * value_flows
@@ -161,12 +168,49 @@ class PPO(ActorCriticAgent):
             model.log_std.grad = (grad_log_prob.unsqueeze(1) * (z * z - 1.0)).sum(0) - hp.ent_coef
         else:
             # d log pi(a) / d logits = onehot(a) - p; d entropy / d logits = -p (log p + entropy).
-            one_hot = torch.zeros_like(p).scatter_(1, actions.unsqueeze(1), 1.0)
+            if one_hot is None:
+                one_hot = torch.zeros_like(p).scatter_(1, actions.unsqueeze(1), 1.0)
             grad_out = grad_log_prob.unsqueeze(1) * (one_hot - p)
             if hp.ent_coef:
+                entropy_each = -(p * log_p).sum(1)
                 grad_out += (hp.ent_coef / n) * p * (log_p + entropy_each.unsqueeze(1))
         backprop.backward(model.actor_layers, actor_inputs, grad_out, model.activation)
         backprop.backward(model.critic_layers, critic_inputs, grad_values.unsqueeze(1), model.activation)
-        approx_kl = ((ratio - 1) - log_ratio).mean()
-        clip_frac = ((ratio - 1).abs() > clip).float().mean()
-        return torch.stack([pg_loss, v_loss, entropy, approx_kl, clip_frac])
+        return MinibatchTerms(unclipped, clipped, value_error, ratio, log_ratio, entropy)
+
+
+class MinibatchTerms(NamedTuple):
+    """What one minibatch leaves for the update's statistics, per sample."""
+
+    unclipped: torch.Tensor  # -A * ratio
+    clipped: torch.Tensor  # -A * clip(ratio)
+    value_error: torch.Tensor
+    ratio: torch.Tensor
+    log_ratio: torch.Tensor
+    entropy: torch.Tensor | tuple[torch.Tensor, torch.Tensor]  # per sample, or (p, log p) of a categorical
+
+
+def approx_kl(terms: list[MinibatchTerms]) -> torch.Tensor:
+    """The mean of (ratio - 1) - log ratio, an estimate of KL(old || new) (Schulman's k3), over the samples."""
+    ratio = torch.cat([t.ratio for t in terms])
+    return ((ratio - 1) - torch.cat([t.log_ratio for t in terms])).mean()
+
+
+@torch.no_grad()
+def update_stats(terms: list[MinibatchTerms], clip: float) -> dict[str, float]:
+    """The update's losses, entropy, KL estimate and clip fraction: means over every sample of every
+    minibatch of every epoch, computed once (per minibatch they would cost a dozen small ops each)."""
+    if not terms:
+        return dict.fromkeys(("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac"), float("nan"))
+    ratio = torch.cat([t.ratio for t in terms])
+    pg_loss = torch.maximum(torch.cat([t.unclipped for t in terms]), torch.cat([t.clipped for t in terms])).mean()
+    v_loss = torch.cat([t.value_error for t in terms]).square().mean()
+    if isinstance(terms[0].entropy, tuple):
+        p, log_p = (torch.cat(parts) for parts in zip(*(t.entropy for t in terms), strict=True))
+        entropy = -(p * log_p).sum(1).mean()
+    else:
+        entropy = torch.cat([t.entropy for t in terms]).mean()
+    kl = ((ratio - 1) - torch.cat([t.log_ratio for t in terms])).mean()
+    clip_frac = ((ratio - 1).abs() > clip).float().mean()
+    means = torch.stack([pg_loss, v_loss, entropy, kl, clip_frac]).tolist()
+    return dict(zip(("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac"), means, strict=True))
