@@ -3,6 +3,7 @@ against the same training in-process."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import signal
@@ -10,14 +11,13 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import httpx
-from websockets.sync.client import connect
+from websockets.asyncio.client import connect
 
 from bench.agents import EVAL_EPISODES, EVAL_EVERY, ours
 from rltrain_service.jobs.status import JobStatus
@@ -113,19 +113,21 @@ def through_service(service: RunningService, seed: int,
     response.raise_for_status()
     job_id = response.json()["id"]
 
-    def subscribe(i: int) -> None:
-        with connect(f"{ws_url}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH) as ws:
-            for message in ws:
+    async def subscribe(i: int) -> None:
+        async with connect(f"{ws_url}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH) as ws:
+            async for message in ws:
                 counts[i] += 1
                 event = json.loads(message)
                 if event["type"] == "status" and JobStatus(event["data"]["status"]).is_terminal():
                     received[i] = time.perf_counter()
 
-    threads = [threading.Thread(target=subscribe, args=(i,)) for i in range(SUBSCRIBERS)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(600)
+    async def subscribe_all() -> None:
+        await asyncio.wait_for(asyncio.gather(*(subscribe(i) for i in range(SUBSCRIBERS))), timeout=600)
+
+    # All subscribers on one event loop: the users they stand for run elsewhere, so on this 2-core machine
+    # they should take as little CPU from the service as a client can (ten threads of the sync client
+    # took 0.055 CPU seconds per job here, one loop 0.042).
+    asyncio.run(subscribe_all())
     # The user knows the job is solved once the terminal event has arrived; the close handshake that
     # follows is not part of it.
     if None in received:
