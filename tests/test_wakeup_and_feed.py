@@ -21,7 +21,7 @@ from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import get_job
 from rltrain_service.worker.runner import Worker
 
-from .factories import add_job
+from .factories import add_job, gridworld_spec
 
 
 def test_an_idle_worker_claims_a_job_when_woken_not_at_its_next_poll(settings, db):
@@ -250,3 +250,24 @@ def test_a_worker_never_blocks_on_a_full_commit_pipe():
     assert time.monotonic() - started < 10
     signal.receiver.close()
     notify({"job_0123456789abcdef": 0})  # nobody will ever read: still no error
+
+
+def test_the_apis_own_write_wakes_the_jobs_sockets_before_the_next_poll(settings, db):
+    from fastapi.testclient import TestClient
+
+    from rltrain_service.api.app import create_app
+    from rltrain_service.auth import create_key
+
+    key = create_key(db, "alice")[1]
+    app = create_app(settings.model_copy(update={"events_poll_interval": 60.0}))  # a minute: only a wake-up helps
+    with TestClient(app, headers={"Authorization": f"Bearer {key}"}) as api:
+        job_id = api.post("/api/v1/jobs", json=gridworld_spec()).json()["id"]  # queued: no worker runs here
+        with api.websocket_connect(f"/api/v1/jobs/{job_id}/events") as ws:
+            first = ws.receive_json()
+            assert first["type"] == "status" and first["data"]["status"] == "queued"
+            time.sleep(0.2)  # the socket has sent what there was and waits
+            started = time.monotonic()
+            assert api.post(f"/api/v1/jobs/{job_id}/cancel").status_code == 202
+            last = ws.receive_json()
+            assert last["type"] == "status" and last["data"]["status"] == "cancelled"
+            assert time.monotonic() - started < 10

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable
+import asyncio
+from collections.abc import AsyncIterator, Callable, Mapping
 from contextlib import asynccontextmanager
 from multiprocessing.connection import Connection
 
@@ -31,7 +32,15 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        app.state.db = Database(settings.resolved_database_url())
+        loop = asyncio.get_running_loop()
+
+        def own_commit(last_seqs: Mapping[str, int]) -> None:
+            # The API's own writes with events (a cancel of a queued job, say) wake their sockets at once
+            # too, not at the next poll. They commit on the thread pool; the feed lives on the loop.
+            for job_id, seq in last_seqs.items():
+                loop.call_soon_threadsafe(app.state.event_feed.advance, job_id, seq)
+
+        app.state.db = Database(settings.resolved_database_url(), on_commit=own_commit)
         app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
         stop_watching = watch_commits(commits, app.state.event_feed.advance) if commits is not None else None
         try:
