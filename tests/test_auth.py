@@ -154,11 +154,13 @@ def test_keys_cli_creates_lists_and_revokes(tmp_path):
     assert secret.startswith("rlt_")
     listed = rltrain("list")
     assert key_id in listed.stdout and "erin" in listed.stdout and secret not in listed.stdout
+    assert "never used" in listed.stdout
     settings = Settings(data_dir=tmp_path)
     db = Database(settings.resolved_database_url())
     from rltrain_service.auth import authenticate
 
     assert authenticate(db, settings, secret).user == "erin"
+    assert "last used" in rltrain("list").stdout
     assert rltrain("revoke", key_id).returncode == 0
     assert "revoked" in rltrain("list").stdout
     from rltrain_service.errors import Unauthorized
@@ -168,3 +170,22 @@ def test_keys_cli_creates_lists_and_revokes(tmp_path):
     missing = rltrain("revoke", "key_nope")
     assert missing.returncode != 0 and "no API key" in missing.stderr
     db.dispose()
+
+
+def test_a_keys_last_use_is_recorded_at_most_once_a_minute(db, settings):
+    from datetime import timedelta
+
+    from rltrain_service.auth import authenticate, list_keys
+
+    row, secret = create_key(db, "dave")
+    assert row.last_used_at is None
+    authenticate(db, settings, secret)
+    (first,) = [k.last_used_at for k in list_keys(db) if k.id == row.id]
+    assert first is not None
+    authenticate(db, settings, secret)  # within the minute: no write
+    assert [k.last_used_at for k in list_keys(db) if k.id == row.id] == [first]
+    with db.write() as session:  # a minute and more ago
+        session.get(type(row), row.pk).last_used_at = first - timedelta(minutes=2)
+    authenticate(db, settings, secret)
+    (later,) = [k.last_used_at for k in list_keys(db) if k.id == row.id]
+    assert later >= first

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import os
 import secrets
 from dataclasses import dataclass
+from datetime import timedelta
 
-from sqlalchemy import select
+from sqlalchemy import select, update
+from sqlalchemy.exc import SQLAlchemyError
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import ApiKey, utcnow
@@ -23,6 +26,9 @@ from rltrain_service.settings import Settings
 KEY_PREFIX = "rlt_"
 OPERATOR = "operator"
 LOCAL = "local"
+LAST_USED_RESOLUTION = timedelta(minutes=1)
+
+log = logging.getLogger("rltrain.api")
 
 
 @dataclass(frozen=True)
@@ -75,7 +81,21 @@ def authenticate(db: Database, settings: Settings, presented: str | None) -> Pri
         row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(presented)))
     if row is None or row.revoked_at is not None:
         raise Unauthorized("invalid or revoked API key")
+    _note_use(db, row)
     return Principal(row.user, row.id)
+
+
+def _note_use(db: Database, row: ApiKey) -> None:
+    """Record when a key was last used (``keys list`` shows it), at most once a minute per key: a busy
+    client must not turn every request into a write. A failed write never fails the request."""
+    now = utcnow()
+    if row.last_used_at is not None and now - row.last_used_at < LAST_USED_RESOLUTION:
+        return
+    try:
+        with db.write() as session:
+            session.execute(update(ApiKey).where(ApiKey.id == row.id).values(last_used_at=now))
+    except SQLAlchemyError:
+        log.warning("could not record the use of API key %s", row.id, exc_info=True)
 
 
 def bearer_token(header: str | None) -> str | None:

@@ -114,7 +114,8 @@ def keys(action: str, user: str | None = None, name: str | None = None, key_id: 
         elif action == "list":
             for row in list_keys(db):
                 state = f"revoked {row.revoked_at:%Y-%m-%d %H:%M}" if row.revoked_at else "active"
-                print(f"{row.id}\t{row.user}\t{row.prefix}...\t{state}\t{row.name or ''}")
+                used = f"last used {row.last_used_at:%Y-%m-%d %H:%M}" if row.last_used_at else "never used"
+                print(f"{row.id}\t{row.user}\t{row.prefix}...\t{state}\t{used}\t{row.name or ''}")
         else:
             row = revoke_key(db, key_id or "")
             print(f"{row.id} revoked")
