@@ -7,7 +7,8 @@ from pathlib import Path
 from alembic import command
 from alembic.config import Config
 
-MIGRATIONS_DIR = Path(__file__).resolve().parents[3] / "migrations"
+# The repository's migrations/, linked into the package (and copied into a wheel) as rltrain_service/migrations.
+MIGRATIONS_DIR = Path(__file__).resolve().parents[1] / "migrations"
 
 
 def alembic_config(url: str) -> Config:
@@ -21,5 +22,5 @@ def alembic_config(url: str) -> Config:
 def upgrade_to_head(url: str) -> None:
     """Apply every migration the database has not seen yet (idempotent)."""
     if not MIGRATIONS_DIR.is_dir():
-        raise RuntimeError(f"migrations not found at {MIGRATIONS_DIR}; install rltrain-service from its source tree")
+        raise RuntimeError(f"migrations not found at {MIGRATIONS_DIR}: this install of rltrain-service is incomplete")
     command.upgrade(alembic_config(url), "head")
