@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import gc
 import statistics
 
 from bench import agents as A
@@ -128,6 +129,11 @@ def service_report(seeds: list[int], repeats: int) -> list[str]:
     """The same PPO job through a running service and in-process; the report's lines."""
     lines: list[str] = []
     service, local = [], []
+    # What a worker does before its first job (worker/processes.py), done here for the in-process side:
+    # everything alive now (torch, SB3, the runs above) leaves the cyclic collector's view, so the
+    # in-process runs do not pay for scanning this process's leftovers and the comparison is even.
+    gc.collect()
+    gc.freeze()
     with S.running_service() as running:
         # One running service, jobs one after another; each service run alternates with the same job
         # in-process, so drifts in the machine's speed hit both sides alike.
