@@ -16,7 +16,7 @@ import torch
 from bench.common import Run, SolveClock
 from rltrain_service.agents.base import NullHooks, TrainingConfig
 from rltrain_service.agents.registry import AGENTS
-from rltrain_service.agents.trainer import run_training
+from rltrain_service.agents.trainer import EVAL_SEED_OFFSET, run_training
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.jobs.spec import resolve_hyperparameters
 
@@ -58,6 +58,9 @@ def sb3(agent: str, seed: int, budget: int) -> Run:
 
     clock = SolveClock()
     eval_env = gym.make("CartPole-v1")
+    # Seeded once, as our evaluations are (trainer.EVAL_SEED_OFFSET): every later reset draws from this RNG,
+    # so a seed's evaluations, and with them its time to solve, are the same run after run.
+    eval_env.reset(seed=seed + EVAL_SEED_OFFSET)
 
     class Eval(BaseCallback):
         next_eval = EVAL_EVERY
