@@ -17,11 +17,10 @@ from rltrain_service.commit_signal import CommitNotifier, CommitSignal, LineRead
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event, Job
 from rltrain_service.jobs.events import NewEvent, append_events
-from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import get_job
 from rltrain_service.worker.runner import Worker
 
-from .factories import add_job, gridworld_spec
+from .factories import add_job, gridworld_spec, wait_until_succeeded
 
 
 def test_an_idle_worker_claims_a_job_when_woken_not_at_its_next_poll(settings, db):
@@ -35,10 +34,7 @@ def test_an_idle_worker_claims_a_job_when_woken_not_at_its_next_poll(settings, d
         time.sleep(0.3)  # the worker has polled the empty queue and sleeps for up to a minute
         job = add_job(db, total_episodes=5)
         wakeup.set()
-        deadline = time.monotonic() + 10
-        while get_job(db, job.id).status != JobStatus.SUCCEEDED:
-            assert time.monotonic() < deadline, "the woken worker did not run the job"
-            time.sleep(0.05)
+        wait_until_succeeded(db, job.id, 10, "the woken worker did not run the job")
     finally:
         shutdown.set()
         wakeup.set()

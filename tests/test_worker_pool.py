@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import time
 
-from rltrain_service.jobs.status import JobStatus
-from rltrain_service.jobs.store import get_job
 from rltrain_service.worker.processes import WorkerPool
 
-from .factories import add_job
+from .factories import add_job, wait_until_succeeded
 
 
 def test_idle_workers_stop_at_once_when_asked(settings, db):
@@ -18,10 +16,7 @@ def test_idle_workers_stop_at_once_when_asked(settings, db):
     try:
         job = add_job(db, total_episodes=1)
         pool.job_queued()
-        deadline = time.monotonic() + 60
-        while get_job(db, job.id).status != JobStatus.SUCCEEDED:
-            assert time.monotonic() < deadline, "the pool's workers did not run the job"
-            time.sleep(0.05)
+        wait_until_succeeded(db, job.id, 60, "the pool's workers did not run the job")
         time.sleep(0.5)  # both workers are back in their wait
     finally:
         started = time.monotonic()
