@@ -179,6 +179,9 @@ class PPO(ActorCriticAgent):
         return MinibatchTerms(unclipped, clipped, value_error, ratio, log_ratio, entropy)
 
 
+UPDATE_STATS = ("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac")
+
+
 class MinibatchTerms(NamedTuple):
     """What one minibatch leaves for the update's statistics, per sample."""
 
@@ -201,7 +204,7 @@ def update_stats(terms: list[MinibatchTerms], clip: float) -> dict[str, float]:
     """The update's losses, entropy, KL estimate and clip fraction: means over every sample of every
     minibatch of every epoch, computed once (per minibatch they would cost a dozen small ops each)."""
     if not terms:
-        return dict.fromkeys(("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac"), float("nan"))
+        return dict.fromkeys(UPDATE_STATS, float("nan"))
     ratio = torch.cat([t.ratio for t in terms])
     pg_loss = torch.maximum(torch.cat([t.unclipped for t in terms]), torch.cat([t.clipped for t in terms])).mean()
     v_loss = torch.cat([t.value_error for t in terms]).square().mean()
@@ -210,7 +213,6 @@ def update_stats(terms: list[MinibatchTerms], clip: float) -> dict[str, float]:
         entropy = -(p * log_p).sum(1).mean()
     else:
         entropy = torch.cat([t.entropy for t in terms]).mean()
-    kl = ((ratio - 1) - torch.cat([t.log_ratio for t in terms])).mean()
     clip_frac = ((ratio - 1).abs() > clip).float().mean()
-    means = torch.stack([pg_loss, v_loss, entropy, kl, clip_frac]).tolist()
-    return dict(zip(("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac"), means, strict=True))
+    means = torch.stack([pg_loss, v_loss, entropy, approx_kl(terms), clip_frac]).tolist()
+    return dict(zip(UPDATE_STATS, means, strict=True))

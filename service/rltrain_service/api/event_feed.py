@@ -65,8 +65,7 @@ class EventFeed:
         else:
             self._followers.pop(job_id, None)
             self._pages.pop(job_id, None)
-            if job_id not in self._waiters:
-                self._latest.pop(job_id, None)
+            self._forget_if_unused(job_id)
 
     async def page(self, job_id: str, after: int,
                    fetch: Callable[[], Awaitable[list[EncodedEvent]]]) -> list[EncodedEvent]:
@@ -109,8 +108,11 @@ class EventFeed:
             waiters.discard(woken)
             if not waiters:
                 self._waiters.pop(job_id, None)
-                if job_id not in self._followers:
-                    self._latest.pop(job_id, None)
+                self._forget_if_unused(job_id)
+
+    def _forget_if_unused(self, job_id: str) -> None:
+        if job_id not in self._followers and job_id not in self._waiters:
+            self._latest.pop(job_id, None)
 
     def advance(self, job_id: str, last_seq: int) -> None:
         """A local worker has committed the job's events up to ``last_seq``: wake its sockets now."""
