@@ -8,17 +8,19 @@ both sides and their time is taken off the training clock.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from bench.common import Run, SolveClock
-from rltrain_service.agents.base import NullHooks, TrainingConfig
+from rltrain_service.agents.base import NullHooks
 from rltrain_service.agents.registry import AGENTS
 from rltrain_service.agents.trainer import EVAL_SEED_OFFSET, run_training
 from rltrain_service.envs.catalog import env_spaces
-from rltrain_service.jobs.spec import resolve_hyperparameters
+from rltrain_service.jobs.resolve import resolve_hyperparameters
+from rltrain_service.spec import CheckpointConfig, EvalConfig, JobSpec
 
 EVAL_EVERY = 2500
 EVAL_EPISODES = 20
@@ -38,14 +40,20 @@ class _Hooks(NullHooks):
             self.returns.append(values["return"])
 
 
+def _spec(agent: str, env: str, seed: int, eval_every: int | None, eval_episodes: int, **budget: Any) -> JobSpec:
+    """The agent's resolved defaults on ``env``, with no periodic checkpoints (as a job spec would be)."""
+    hp = resolve_hyperparameters(AGENTS[agent], env, {}, env_spaces(env)[0]).model_dump(mode="json")
+    return JobSpec(agent=agent, env=env, hyperparameters=hp, seed=seed,
+                   eval=EvalConfig(every_timesteps=eval_every, episodes=eval_episodes),
+                   checkpoint=CheckpointConfig(every_seconds=None), **budget)
+
+
 def ours(agent: str, seed: int, budget: int, env: str = "CartPole-v1", stop: float | None = 475.0,
          eval_every: int = EVAL_EVERY) -> tuple[Run, _Hooks]:
-    hp = resolve_hyperparameters(AGENTS[agent], env, {}, env_spaces(env)[0])
     clock = SolveClock()
     hooks = _Hooks(clock)
-    result = run_training(TrainingConfig(agent, env, {}, hp, seed=seed, total_timesteps=budget,
-                                         eval_every_timesteps=eval_every, eval_episodes=EVAL_EPISODES,
-                                         stop_on_eval_return=stop), hooks)
+    result = run_training(_spec(agent, env, seed, eval_every, EVAL_EPISODES, total_timesteps=budget,
+                                stop_on_eval_return=stop), hooks)
     return clock.finish(result.timesteps), hooks
 
 
@@ -88,20 +96,17 @@ def sb3(agent: str, seed: int, budget: int) -> Run:
 
 def q_learning_gridworld(seed: int) -> int | None:
     """Training episodes until the greedy GridWorld policy is optimal (an evaluation of length 6)."""
-    hp = resolve_hyperparameters(AGENTS["q_learning"], "GridWorld-v0", {}, env_spaces("GridWorld-v0")[0])
     clock = SolveClock()
     hooks = _Hooks(clock)
-    run_training(TrainingConfig("q_learning", "GridWorld-v0", {}, hp, seed=seed, total_episodes=1000,
-                                eval_every_timesteps=100, eval_episodes=1, stop_on_eval_return=9.5), hooks)
+    run_training(_spec("q_learning", "GridWorld-v0", seed, 100, 1, total_episodes=1000, stop_on_eval_return=9.5),
+                 hooks)
     return next((episode for episode, mean in hooks.episodes_at_eval if mean >= 9.5), None)
 
 
 def q_learning_cartpole(seed: int, episodes: int = 5000) -> tuple[int | None, float]:
     """First training episode at which the mean return of the last 100 reaches 475, and the best mean."""
-    hp = resolve_hyperparameters(AGENTS["q_learning"], "CartPole-v1", {}, env_spaces("CartPole-v1")[0])
     hooks = _Hooks(SolveClock())
-    run_training(TrainingConfig("q_learning", "CartPole-v1", {}, hp, seed=seed, total_episodes=episodes,
-                                eval_every_timesteps=None), hooks)
+    run_training(_spec("q_learning", "CartPole-v1", seed, None, 10, total_episodes=episodes), hooks)
     returns = np.asarray(hooks.returns)
     means = np.convolve(returns, np.ones(100) / 100, mode="valid") if len(returns) >= 100 else np.array([0.0])
     hit = np.flatnonzero(means >= 475.0)

@@ -23,6 +23,11 @@ def run_migrations_online() -> None:
     database = Database(_url())
     try:
         with database.engine.connect() as connection:
+            if database.is_sqlite:
+                # A batch migration recreates a table (copy, drop, rename); with foreign keys on, dropping
+                # ``jobs`` would cascade into every job's events and checkpoints. The pragma only takes
+                # effect outside a transaction, so it goes straight to the driver before Alembic begins one.
+                connection.connection.driver_connection.execute("PRAGMA foreign_keys=OFF")  # type: ignore[union-attr]
             context.configure(
                 connection=connection,
                 target_metadata=Base.metadata,

@@ -6,11 +6,11 @@ import time
 from typing import Any
 
 from rltrain_service.db.engine import Database
-from rltrain_service.jobs.spec import resolve_job
+from rltrain_service.jobs.resolve import resolve_job
 from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import create_job, get_job
-from rltrain_service.schemas import JobCreate
 from rltrain_service.settings import Settings
+from rltrain_service.spec import CheckpointConfig, EvalConfig, JobCreate, JobSpec
 
 
 def gridworld_spec(**overrides: Any) -> dict[str, Any]:
@@ -30,3 +30,15 @@ def wait_until_succeeded(db: Database, job_id: str, timeout: float, what: str) -
     while get_job(db, job_id).status != JobStatus.SUCCEEDED:
         assert time.monotonic() < deadline, what
         time.sleep(0.05)
+
+
+def training_spec(agent: str, env: str, hyperparameters: dict[str, Any], *, seed: int = 0,
+                  env_kwargs: dict[str, Any] | None = None, eval_every: int | None = 5000, eval_episodes: int = 10,
+                  checkpoint_every: int | None = None, checkpoint_every_seconds: float | None = None,
+                  **options: Any) -> JobSpec:
+    """A JobSpec for driving ``run_training`` directly: evaluations every 5000 steps and no periodic
+    checkpoints unless asked otherwise."""
+    return JobSpec(agent=agent, env=env, env_kwargs=env_kwargs or {}, hyperparameters=hyperparameters, seed=seed,
+                   eval=EvalConfig(every_timesteps=eval_every, episodes=eval_episodes),
+                   checkpoint=CheckpointConfig(every_timesteps=checkpoint_every,
+                                               every_seconds=checkpoint_every_seconds), **options)

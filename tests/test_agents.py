@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from rltrain._checkpoint import read_checkpoint, write_checkpoint
-from rltrain._policy import Policy
-from rltrain_service.agents.base import TrainingConfig
+from rltrain.checkpoint import read_checkpoint, write_checkpoint
+from rltrain.policy import Policy
 from rltrain_service.agents.dqn import DQN, DQNHyperparameters, td_targets
 from rltrain_service.agents.q_learning import QLearning, QLearningHyperparameters
 from rltrain_service.agents.trainer import build_agent, run_training
 from rltrain_service.envs.catalog import make_env
 from rltrain_service.envs.gridworld import GridWorldEnv
-from rltrain_service.jobs.spec import resolve_hyperparameters
+from rltrain_service.jobs.resolve import resolve_hyperparameters
+from tests.factories import training_spec
 
 from .hooks import RecordingHooks
 
@@ -26,7 +26,7 @@ def one_thread():
 
 def resolved(agent_cls, env_id, **given):
     obs_space = make_env(env_id).observation_space
-    return resolve_hyperparameters(agent_cls, env_id, given, obs_space)
+    return resolve_hyperparameters(agent_cls, env_id, given, obs_space).model_dump(mode="json")
 
 
 def greedy_walk(policy_act, size=4, max_steps=50) -> int | None:
@@ -42,8 +42,8 @@ def greedy_walk(policy_act, size=4, max_steps=50) -> int | None:
 
 def test_q_learning_gridworld_greedy_policy_is_optimal():
     hooks = RecordingHooks()
-    config = TrainingConfig("q_learning", "GridWorld-v0", {"size": 4, "max_steps": 100},
-                            resolved(QLearning, "GridWorld-v0"), seed=0, total_episodes=1000)
+    config = training_spec("q_learning", "GridWorld-v0", resolved(QLearning, "GridWorld-v0"),
+                           env_kwargs={"size": 4, "max_steps": 100}, seed=0, total_episodes=1000)
     result = run_training(config, hooks)
     assert result.episodes == 1000
     final = hooks.checkpoints[-1]
@@ -73,8 +73,8 @@ def test_dqn_td_targets_gate_only_on_termination():
 
 def test_dqn_stores_truncated_transitions_as_non_terminal():
     hp = DQNHyperparameters(learning_starts=10_000, hidden_sizes=[8])
-    config = TrainingConfig("dqn", "GridWorld-v0", {"size": 2, "max_steps": 2}, hp.model_dump(), seed=3,
-                            total_timesteps=400, eval_every_timesteps=None)
+    config = training_spec("dqn", "GridWorld-v0", hp.model_dump(), env_kwargs={"size": 2, "max_steps": 2}, seed=3,
+                           total_timesteps=400, eval_every=None)
     agent = build_agent(config)
     from rltrain_service.agents.base import TrainingContext
 
@@ -94,9 +94,8 @@ def test_dqn_stores_truncated_transitions_as_non_terminal():
 
 def test_dqn_cartpole_defaults_solve_within_100k_steps():
     hooks = RecordingHooks()
-    config = TrainingConfig("dqn", "CartPole-v1", {}, resolved(DQN, "CartPole-v1"), seed=0,
-                            total_timesteps=100_000, eval_every_timesteps=5000, eval_episodes=10,
-                            stop_on_eval_return=475.0, solved_return=475.0)
+    config = training_spec("dqn", "CartPole-v1", resolved(DQN, "CartPole-v1"), seed=0, total_timesteps=100_000,
+                           eval_every=5000, eval_episodes=10, stop_on_eval_return=475.0, solved_return=475.0)
     result = run_training(config, hooks)
     evals = [m[3]["eval_return_mean"] for m in hooks.of_kind("eval")]
     assert result.solved and max(evals) >= 475.0, evals
@@ -116,7 +115,7 @@ def test_checkpoint_round_trip_gives_the_same_actions(agent_name, env_id, budget
     cls = {"q_learning": QLearning, "dqn": DQN}[agent_name]
     hp = resolved(cls, env_id, **({"learning_starts": 200} if agent_name == "dqn" else {}))
     hooks = RecordingHooks()
-    config = TrainingConfig(agent_name, env_id, {}, hp, seed=1, eval_every_timesteps=None, **budget)
+    config = training_spec(agent_name, env_id, hp, seed=1, eval_every=None, **budget)
     agent = build_agent(config)
     from rltrain_service.agents.base import TrainingContext
 
@@ -152,7 +151,7 @@ def test_pickle_never_reaches_the_checkpoint_reader(tmp_path):
         def __reduce__(self):
             return (open, (str(marker), "w"))
 
-    from rltrain._checkpoint import CheckpointFormatError
+    from rltrain.checkpoint import CheckpointFormatError
 
     with pytest.raises(CheckpointFormatError):
         read_checkpoint(pickle.dumps(Exploit()))
@@ -161,8 +160,8 @@ def test_pickle_never_reaches_the_checkpoint_reader(tmp_path):
 
 def test_q_learning_binned_cartpole_reaches_a_100_episode_mean_of_475():
     hooks = RecordingHooks()
-    config = TrainingConfig("q_learning", "CartPole-v1", {}, resolved(QLearning, "CartPole-v1"), seed=0,
-                            total_episodes=1500, eval_every_timesteps=None)
+    config = training_spec("q_learning", "CartPole-v1", resolved(QLearning, "CartPole-v1"), seed=0,
+                           total_episodes=1500, eval_every=None)
     run_training(config, hooks)
     returns = np.array([m[3]["return"] for m in hooks.of_kind("episode")])
     means = np.convolve(returns, np.ones(100) / 100, mode="valid")

@@ -6,7 +6,7 @@ import hashlib
 
 import pytest
 
-from rltrain._policy import Policy
+from rltrain.policy import Policy
 from rltrain_service.envs.gridworld import GridWorldEnv
 
 from .factories import gridworld_spec

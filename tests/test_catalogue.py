@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from rltrain._checkpoint import write_checkpoint
-from rltrain._policy import Policy
-from rltrain_service.agents.base import TrainingConfig
+from rltrain.checkpoint import write_checkpoint
+from rltrain.policy import Policy
 from rltrain_service.agents.onpolicy import bootstrap_truncated, compute_gae
 from rltrain_service.agents.registry import AGENTS
 from rltrain_service.agents.trainer import build_agent, run_training
 from rltrain_service.envs.catalog import ENVIRONMENTS, env_spaces, make_env
-from rltrain_service.jobs.spec import resolve_hyperparameters
+from rltrain_service.jobs.resolve import resolve_hyperparameters
+from tests.factories import training_spec
 from tests.hooks import RecordingHooks
 
 SMALL = {  # keep the smoke runs tiny
@@ -37,7 +37,7 @@ def one_thread():
 def hp_for(agent: str, env: str, **extra) -> dict:
     cls = AGENTS[agent]
     given = {k: v for k, v in {**SMALL.get(agent, {}), **extra}.items() if k in cls.Hyperparameters.model_fields}
-    return resolve_hyperparameters(cls, env, given, env_spaces(env)[0])
+    return resolve_hyperparameters(cls, env, given, env_spaces(env)[0]).model_dump(mode="json")
 
 
 def test_the_catalogue_covers_every_agent_and_env():
@@ -51,8 +51,8 @@ def test_the_catalogue_covers_every_agent_and_env():
 @pytest.mark.parametrize("agent, env", PAIRS, ids=[f"{a}-{e}" for a, e in PAIRS])
 def test_smoke_every_allowed_pair(agent, env):
     hooks = RecordingHooks()
-    config = TrainingConfig(agent, env, {}, hp_for(agent, env), seed=0, total_timesteps=300,
-                            eval_every_timesteps=150, eval_episodes=2, checkpoint_every_timesteps=200)
+    config = training_spec(agent, env, hp_for(agent, env), seed=0, total_timesteps=300, eval_every=150,
+                           eval_episodes=2, checkpoint_every=200)
     result = run_training(config, hooks)
     assert result.timesteps >= 300
     assert hooks.of_kind("eval") and {c["kind"] for c in hooks.checkpoints} >= {"best", "final", "periodic"}
@@ -71,9 +71,9 @@ def test_smoke_every_allowed_pair(agent, env):
 ])
 def test_on_policy_agents_solve_cartpole(agent, budget, threshold):
     hooks = RecordingHooks()
-    defaults = resolve_hyperparameters(AGENTS[agent], "CartPole-v1", {}, env_spaces("CartPole-v1")[0])
-    config = TrainingConfig(agent, "CartPole-v1", {}, defaults, seed=1, total_timesteps=budget,
-                            eval_every_timesteps=5000, eval_episodes=10, stop_on_eval_return=threshold)
+    defaults = hp_for(agent, "CartPole-v1")
+    config = training_spec(agent, "CartPole-v1", defaults, seed=1, total_timesteps=budget, eval_every=5000,
+                           eval_episodes=10, stop_on_eval_return=threshold)
     result = run_training(config, hooks)
     evals = [round(m[3]["eval_return_mean"]) for m in hooks.of_kind("eval")]
     assert result.best_eval_return >= threshold, evals
@@ -82,8 +82,8 @@ def test_on_policy_agents_solve_cartpole(agent, budget, threshold):
 def test_same_seed_gives_the_identical_metric_stream():
     def stream(seed):
         hooks = RecordingHooks()
-        config = TrainingConfig("ppo", "CartPole-v1", {}, hp_for("ppo", "CartPole-v1"), seed=seed,
-                                total_timesteps=3000, eval_every_timesteps=1000, eval_episodes=3)
+        config = training_spec("ppo", "CartPole-v1", hp_for("ppo", "CartPole-v1"), seed=seed, total_timesteps=3000,
+                               eval_every=1000, eval_episodes=3)
         run_training(config, hooks)
         return [(k, t, e, {n: v for n, v in vals.items() if n not in ("steps_per_second", "eval_seconds")})
                 for k, t, e, vals in hooks.metrics]
@@ -124,8 +124,7 @@ def test_gae_against_hand_computed_values_with_termination_and_truncation():
                                         ("q_learning", "Taxi-v4")])
 def test_checkpoint_round_trip_per_agent(agent, env):
     hooks = RecordingHooks()
-    config = TrainingConfig(agent, env, {}, hp_for(agent, env), seed=2, total_timesteps=500,
-                            eval_every_timesteps=None)
+    config = training_spec(agent, env, hp_for(agent, env), seed=2, total_timesteps=500, eval_every=None)
     run_training(config, hooks)
     final = hooks.checkpoints[-1]
     payload = write_checkpoint(final["tensors"], final["metadata"])
@@ -133,7 +132,7 @@ def test_checkpoint_round_trip_per_agent(agent, env):
     space.seed(0)
     observations = [space.sample() for _ in range(100)]
     restored = build_agent(config)
-    from rltrain._checkpoint import read_checkpoint
+    from rltrain.checkpoint import read_checkpoint
 
     restored.load_policy_tensors(read_checkpoint(payload).tensors)
     expected = np.asarray(restored.predict(np.asarray(observations)))

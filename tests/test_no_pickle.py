@@ -11,6 +11,7 @@ from sqlalchemy import select
 
 from rltrain import CheckpointFormatError, Policy
 from rltrain_service.db.models import Checkpoint, Job, utcnow
+from rltrain_service.jobs.checkpoint_store import checkpoint_store
 from rltrain_service.worker.runner import Worker
 from tests.factories import gridworld_spec
 
@@ -32,7 +33,8 @@ def test_a_pickle_planted_as_a_checkpoint_never_runs(api, db, settings, tmp_path
     with db.write() as session:  # planted with a matching sha256, so only its format can betray it
         session.add(Checkpoint(id="ckpt_evil", job_id=job_id, kind="periodic", timestep=10, episode=1,
                                eval_return=9e9, sha256=hashlib.sha256(payload).hexdigest(),
-                               size_bytes=len(payload), created_at=utcnow(), payload=payload))
+                               size_bytes=len(payload), created_at=utcnow()))
+        checkpoint_store(db).put(session, "ckpt_evil", payload)
 
     downloaded = api.get(f"{API}/jobs/{job_id}/checkpoints/ckpt_evil/download")
     assert downloaded.status_code == 200 and downloaded.content == payload  # bytes are served, never parsed

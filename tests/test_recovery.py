@@ -8,7 +8,7 @@ import time
 
 from sqlalchemy import select
 
-from rltrain_service.db.models import Checkpoint, Event, Job
+from rltrain_service.db.models import Checkpoint, CheckpointBlob, Event, Job
 from rltrain_service.worker.runner import Worker
 from tests.factories import add_job
 
@@ -77,7 +77,8 @@ def test_a_corrupt_checkpoint_is_skipped_for_the_one_before(db, settings):
                                  .order_by(*newest_first)).first()
         previous = session.scalars(select(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.pk != newest.pk)
                                    .order_by(*newest_first)).first()
-        newest.payload = newest.payload[:-10] + b"0123456789"  # flipped bytes, sha256 no longer matches
+        blob = session.get(CheckpointBlob, newest.id)
+        blob.payload = blob.payload[:-10] + b"0123456789"  # flipped bytes, sha256 no longer matches
     resumer = Worker(settings, name="r")
     assert resumer.run_one()
     resumer.db.dispose()

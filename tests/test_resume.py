@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from rltrain._checkpoint import read_checkpoint, write_checkpoint
-from rltrain_service.agents.base import TrainingConfig, TrainingContext
+from rltrain.checkpoint import read_checkpoint, write_checkpoint
+from rltrain_service.agents.base import TrainingContext
 from rltrain_service.agents.trainer import build_agent, run_training
+from tests.factories import training_spec
 from tests.hooks import RecordingHooks
 from tests.test_catalogue import hp_for
 
@@ -26,8 +27,8 @@ def one_thread_and_eager_polling(monkeypatch):
 
 
 def config_for(agent, env, budget):
-    return TrainingConfig(agent, env, {}, hp_for(agent, env), seed=5, total_timesteps=budget,
-                          eval_every_timesteps=400, eval_episodes=2)
+    return training_spec(agent, env, hp_for(agent, env), seed=5, total_timesteps=budget, eval_every=400,
+                         eval_episodes=2)
 
 
 @pytest.mark.parametrize("agent, env", AGENT_ENVS, ids=[f"{a}-{e}" for a, e in AGENT_ENVS])
@@ -71,9 +72,9 @@ class SlowEpisodes(RecordingHooks):
 
 @pytest.mark.parametrize("every_seconds, every_timesteps", [(0.1, None), (None, None), (0.1, 1_000_000)])
 def test_periodic_checkpoints_fall_due_by_training_time(every_seconds, every_timesteps):
-    config = TrainingConfig("q_learning", "GridWorld-v0", {}, hp_for("q_learning", "GridWorld-v0"), seed=0,
-                            total_episodes=120, eval_every_timesteps=None, checkpoint_every_seconds=every_seconds,
-                            checkpoint_every_timesteps=every_timesteps)
+    config = training_spec("q_learning", "GridWorld-v0", hp_for("q_learning", "GridWorld-v0"), seed=0,
+                           total_episodes=120, eval_every=None, checkpoint_every_seconds=every_seconds,
+                           checkpoint_every=every_timesteps)
     hooks = SlowEpisodes()
     started = time.monotonic()
     run_training(config, hooks)

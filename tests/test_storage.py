@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
 
 import pytest
@@ -9,6 +10,7 @@ from sqlalchemy import inspect, select, text
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event, Job
+from rltrain_service.jobs.checkpoint_store import checkpoint_store
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.queue import (
     Claim,
@@ -28,7 +30,7 @@ def test_schema_comes_from_alembic_at_head(db):
     tables = set(inspect(db.engine).get_table_names())
     assert {"jobs", "events", "checkpoints", "api_keys", "alembic_version"} <= tables
     with db.read() as session:
-        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0003"
+        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0004"
 
 
 def test_sqlite_runs_with_wal_busy_timeout_and_foreign_keys(tmp_path):
@@ -105,10 +107,10 @@ def test_writes_from_a_stale_lease_are_refused(db):
     with pytest.raises(LeaseLost):
         heartbeat(db, stale, 30)
     with pytest.raises(LeaseLost):
-        record_progress(db, stale, ProgressUpdate([], 1, 1))
+        record_progress(db, checkpoint_store(db), stale, ProgressUpdate([], 1, 1))
     with pytest.raises(LeaseLost):
-        finish_job(db, stale, JobStatus.SUCCEEDED)
-    finish_job(db, claim, JobStatus.SUCCEEDED)
+        finish_job(db, checkpoint_store(db), stale, JobStatus.SUCCEEDED)
+    finish_job(db, checkpoint_store(db), claim, JobStatus.SUCCEEDED)
     with pytest.raises(LeaseLost):  # once finished, even the real holder cannot write
         heartbeat(db, claim, 30)
 
@@ -128,7 +130,8 @@ def test_progress_batches_land_with_the_job_progress(db):
     claim = claim_next_job(db, "w", 30)
     events = [NewEvent("metric", {"values": {"return": float(i)}}, kind="episode", timestep=i, episode=i)
               for i in range(1, 201)]
-    record_progress(db, claim, ProgressUpdate(events, 200, 200, 1234.0, {"mean_return_last_100": 150.5}))
+    record_progress(db, checkpoint_store(db), claim,
+                    ProgressUpdate(events, 200, 200, 1234.0, {"mean_return_last_100": 150.5}))
     with db.read() as session:
         row = session.scalar(select(Job).where(Job.id == job.id))
         count = len(list(session.scalars(select(Event).where(Event.job_id == job.id, Event.type == "metric"))))
@@ -149,7 +152,7 @@ def test_expired_lease_is_requeued_then_fails_worker_lost_after_max_attempts(db)
     second = claim_next_job(db, "w2", lease_seconds=0.2)
     assert (second.job_id, second.attempt) == (job.id, 2)
     with pytest.raises(LeaseLost):  # the first worker, waking up, is fenced off
-        record_progress(db, first, ProgressUpdate([], 10, 1))
+        record_progress(db, checkpoint_store(db), first, ProgressUpdate([], 10, 1))
     time.sleep(0.3)
     assert requeue_expired_leases(db, max_attempts=2) == [job.id]
     with db.read() as session:
@@ -171,7 +174,7 @@ def test_a_best_checkpoint_waits_for_the_flush_and_lands_in_order_with_the_metri
 
     job = add_job(db)
     claim = claim_next_job(db, "w", 30)
-    hooks = JobHooks(db, claim, flush_interval=60.0, keep_last=3, stop=threading.Event())
+    hooks = JobHooks(db, checkpoint_store(db), claim, flush_interval=60.0, keep_last=3, stop=threading.Event())
     tensors = {"w": np.arange(4, dtype=np.float32)}
     for i in range(150):
         hooks.metric("episode", i, i, {"return": float(i)})
@@ -204,13 +207,13 @@ def test_finishing_a_job_writes_its_last_progress_and_best_checkpoint_before_the
     claim = claim_next_job(db, "w", 30)
     commits = []
     db.on_commit = lambda seqs: commits.append(dict(seqs))
-    hooks = JobHooks(db, claim, flush_interval=60.0, keep_last=3, stop=threading.Event())
+    hooks = JobHooks(db, checkpoint_store(db), claim, flush_interval=60.0, keep_last=3, stop=threading.Event())
     for i in range(1, 31):
         hooks.metric("episode", i, i, {"return": float(i)})
     hooks.checkpoint("best", 30, 30, 20.0, {"w": np.zeros(2, dtype=np.float32)}, {"kind": "best"})
     hooks.metric("episode", 31, 31, {"return": 31.0})
     hooks.timesteps, hooks.episodes = 31, 31
-    finish_job(db, claim, JobStatus.SUCCEEDED, progress=hooks.take_progress())
+    finish_job(db, checkpoint_store(db), claim, JobStatus.SUCCEEDED, progress=hooks.take_progress())
     assert len(commits) == 1  # one transaction: metrics, checkpoint and the end
     with db.read() as session:
         log = session.scalars(select(Event).where(Event.job_id == job.id).order_by(Event.seq)).all()
@@ -221,3 +224,52 @@ def test_finishing_a_job_writes_its_last_progress_and_best_checkpoint_before_the
     assert (row.status, row.progress_timesteps, row.progress_episodes) == ("succeeded", 31, 31)
     assert row.mean_return_last_100 == pytest.approx(np.mean(range(1, 32)))
     assert [c.kind for c in stored] == ["best"]
+
+
+def test_migration_0004_moves_a_stored_job_into_one_spec_and_its_checkpoint_bytes_into_the_store(tmp_path):
+    """A database at 0003 with a job and a checkpoint upgrades with nothing lost: the option columns
+    become the job's spec, the payload moves to checkpoint_blobs."""
+    from alembic import command
+
+    from rltrain_service.db.migrate import alembic_config, upgrade_to_head
+    from rltrain_service.jobs.checkpoint_store import checkpoint_store, read_verified
+    from rltrain_service.spec import JobSpec
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    command.upgrade(alembic_config(url), "0003")
+    old = Database(url)
+    with old.engine.begin() as conn:
+        conn.execute(text(
+            "INSERT INTO jobs (id, status, agent, env, env_kwargs, hyperparameters, seed, total_timesteps, "
+            "total_episodes, eval_every_timesteps, eval_episodes, stop_on_eval_return, solved_return, "
+            "checkpoint_every_timesteps, checkpoint_every_seconds, checkpoint_keep_last, name, tags, priority, "
+            "created_at, attempts, cancel_requested, progress_timesteps, progress_episodes, solved, last_seq, "
+            "owner, pause_requested, time_limit_seconds, running_seconds) VALUES ('job_old', 'succeeded', "
+            "'q_learning', 'GridWorld-v0', '{\"size\": 4}', '{\"gamma\": 0.9}', 7, NULL, 50, 5000, 10, NULL, 9.0, "
+            "NULL, 30.0, 3, 'old run', '[\"a\"]', 2, '2026-12-01 00:00:00', 1, 0, 100, 50, 1, 3, 'alice', 0, "
+            "60.0, 1.5)"))
+        conn.execute(text(
+            "INSERT INTO checkpoints (id, job_id, kind, timestep, episode, eval_return, sha256, size_bytes, "
+            "created_at, payload) VALUES ('ckpt_old', 'job_old', 'final', 100, 50, NULL, "
+            "'2cf24dba5fb0a30e26e83b2ac5b9e29e1b161e5c1fa7425e73043362938b9824', 5, '2026-12-01 00:00:00', "
+            "X'68656c6c6f')"))
+        conn.execute(text("INSERT INTO events (job_id, seq, type, time, data) VALUES "
+                          "('job_old', 1, 'status', '2026-12-01 00:00:00', '{\"status\": \"queued\"}')"))
+    old.dispose()
+    upgrade_to_head(url)
+    new = Database(url)
+    try:
+        with new.read() as session:
+            row = session.scalar(select(Job).where(Job.id == "job_old"))
+            # Recreating ``jobs`` (SQLite's way to drop columns) must not cascade into its events.
+            events = session.scalars(select(Event).where(Event.job_id == "job_old")).all()
+        assert [(e.seq, e.superseded) for e in events] == [(1, False)]
+        spec = JobSpec.model_validate(row.spec)
+        assert (spec.agent, spec.env, spec.seed, spec.total_episodes, spec.name, spec.tags, spec.priority) == (
+            "q_learning", "GridWorld-v0", 7, 50, "old run", ["a"], 2)
+        assert (spec.env_kwargs, spec.hyperparameters, spec.time_limit_seconds, spec.solved_return) == (
+            {"size": 4}, {"gamma": 0.9}, 60.0, 9.0)
+        assert (spec.eval.every_timesteps, spec.checkpoint.every_seconds, spec.checkpoint.keep_last) == (5000, 30.0, 3)
+        assert read_verified(checkpoint_store(new), "ckpt_old", hashlib.sha256(b"hello").hexdigest()) == b"hello"
+    finally:
+        new.dispose()

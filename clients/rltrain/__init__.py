@@ -12,7 +12,6 @@ Errors are typed (see ``rltrain._errors`` for the tree), all under ``RLTrainErro
 """
 
 from rltrain._async_client import AsyncClient
-from rltrain._checkpoint import CheckpointFormatError, read_checkpoint
 from rltrain._client import Client
 from rltrain._errors import (
     APIError,
@@ -29,7 +28,8 @@ from rltrain._errors import (
     ValidationFailed,
 )
 from rltrain._models import Checkpoint, Event, Job, JobPage, Metric
-from rltrain._policy import Policy
+from rltrain.checkpoint import CheckpointFormatError, read_checkpoint
+from rltrain.policy import Policy
 
 __all__ = [
     "APIError",

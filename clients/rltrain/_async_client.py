@@ -114,7 +114,7 @@ class AsyncClient(BaseClient):
         return payload
 
     async def load_policy(self, job_id: str, checkpoint: str = "best"):
-        from rltrain._policy import Policy
+        from rltrain.policy import Policy
 
         return Policy.from_bytes(await self.download_checkpoint(job_id, checkpoint))
 

@@ -124,7 +124,7 @@ class Client(BaseClient):
 
     def load_policy(self, job_id: str, checkpoint: str = "best"):
         """The trained policy, to act with locally (needs ``rltrain[policy]``: numpy and safetensors)."""
-        from rltrain._policy import Policy
+        from rltrain.policy import Policy
 
         return Policy.from_bytes(self.download_checkpoint(job_id, checkpoint))
 

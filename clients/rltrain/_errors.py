@@ -3,6 +3,7 @@
     RLTrainError
     ├── TransportError          the server could not be reached, or the connection broke
     ├── Timeout                 wait() ran out of time
+    ├── MissingExtra            a feature needs an optional extra that is not installed
     └── APIError                the server answered with an error ({"error": {...}})
         ├── BadRequest          400 and other 4xx without a class of their own
         ├── Unauthorized        401
@@ -29,6 +30,16 @@ class TransportError(RLTrainError):
 
 class Timeout(RLTrainError):
     """A wait ran past its deadline."""
+
+
+class MissingExtra(RLTrainError, ImportError):
+    """A feature needs packages of an optional extra: ``pip install 'rltrain[<extra>]'``."""
+
+    def __init__(self, feature: str, extra: str, missing: str):
+        super().__init__(f"{feature} needs the '{extra}' extra ({missing} is not installed): "
+                         f"pip install 'rltrain[{extra}]'")
+        self.extra = extra
+        self.missing = missing
 
 
 class APIError(RLTrainError):

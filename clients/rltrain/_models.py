@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, TypedDict
 
 from pydantic import BaseModel, ConfigDict
 
@@ -12,6 +12,37 @@ TERMINAL_STATUSES = frozenset({"succeeded", "failed", "cancelled"})
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="allow")
+
+
+class EvalOptions(TypedDict, total=False):
+    every_timesteps: int | None
+    episodes: int
+
+
+class CheckpointOptions(TypedDict, total=False):
+    every_timesteps: int | None
+    every_seconds: float | None
+    keep_last: int
+
+
+class JobFields(TypedDict, total=False):
+    """The fields of a job submission (the server's ``JobCreate``), as ``submit()`` takes them; a test
+    holds them equal to the server's OpenAPI document."""
+
+    agent: str
+    env: str
+    env_kwargs: dict[str, Any]
+    hyperparameters: dict[str, Any]
+    total_timesteps: int | None
+    total_episodes: int | None
+    seed: int | None
+    eval: EvalOptions
+    stop_on_eval_return: float | None
+    checkpoint: CheckpointOptions
+    name: str | None
+    tags: list[str]
+    priority: int
+    time_limit_seconds: float | None
 
 
 class Progress(_Model):
@@ -56,6 +87,10 @@ class Job(_Model):
     name: str | None = None
     tags: list[str] = []
     priority: int = 0
+    eval: dict[str, Any] = {}
+    checkpoint: dict[str, Any] = {}
+    stop_on_eval_return: float | None = None
+    time_limit_seconds: float | None = None
 
     @property
     def is_finished(self) -> bool:
@@ -99,3 +134,41 @@ class Event(_Model):
     @property
     def is_terminal(self) -> bool:
         return self.type == "status" and self.data.get("status") in TERMINAL_STATUSES
+
+
+class Health(_Model):
+    status: str
+
+
+class PolicyTable(_Model):
+    """A tabular agent's greedy policy: the Q-table, the greedy action per state, GridWorld's grid."""
+
+    checkpoint_id: str
+    q_values: list[list[float]]
+    greedy_actions: list[int]
+    grid: list[list[str]] | None = None
+
+
+class AgentInfo(_Model):
+    """One agent of the server's catalogue (``GET /agents``)."""
+
+    name: str
+    description: str
+    paper: str = ""
+    observation_spaces: list[str]
+    action_spaces: list[str]
+    hyperparameters_schema: dict[str, Any]
+    defaults: dict[str, Any]
+    env_defaults: dict[str, dict[str, Any]] = {}
+
+
+class EnvInfo(_Model):
+    """One environment of the server's catalogue (``GET /envs``)."""
+
+    id: str
+    description: str
+    observation_space: dict[str, Any]
+    action_space: dict[str, Any]
+    env_kwargs_schema: dict[str, Any]
+    solved_return: float | None = None
+    agents: list[str] = []

@@ -7,55 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-
-class StrictModel(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-
-
-class EvalConfig(StrictModel):
-    every_timesteps: int | None = Field(
-        5000, ge=1, le=100_000_000, description="Evaluate every this many env steps; null: only at the end."
-    )
-    episodes: int = Field(10, ge=1, le=1000, description="Episodes per evaluation.")
-
-
-class CheckpointConfig(StrictModel):
-    """When periodic (resumable) checkpoints are saved: every ``every_seconds`` of training, and/or every
-    ``every_timesteps`` env steps, whichever falls due first. They bound what a crashed worker loses;
-    a shutdown or pause saves one anyway."""
-
-    every_timesteps: int | None = Field(
-        None, ge=1, le=100_000_000,
-        description="Save a periodic (resumable) checkpoint every this many env steps; null: not by steps.",
-    )
-    every_seconds: float | None = Field(
-        30.0, ge=0.1, le=86_400.0,
-        description="Save a periodic checkpoint every this many seconds of training; null: not by time.",
-    )
-    keep_last: int = Field(3, ge=1, le=100, description="Periodic checkpoints kept (best and final always are).")
-
-
-class JobCreate(StrictModel):
-    """A training job to run. ``hyperparameters`` and ``env_kwargs`` are validated per agent and env."""
-
-    agent: str = Field(..., max_length=64, description="q_learning | dqn | ...; see GET /agents.")
-    env: str = Field(..., max_length=64, description="An environment id from GET /envs.")
-    env_kwargs: dict[str, Any] = Field(default_factory=dict)
-    hyperparameters: dict[str, Any] = Field(default_factory=dict)
-    total_timesteps: int | None = Field(None, ge=1, description="Stop after this many env steps.")
-    total_episodes: int | None = Field(None, ge=1, description="Stop after this many episodes.")
-    seed: int | None = Field(None, ge=0, le=2**32 - 1, description="When absent the server picks one.")
-    eval: EvalConfig = Field(default_factory=EvalConfig)
-    stop_on_eval_return: float | None = Field(
-        None, ge=-1e9, le=1e9, description="Finish early, solved, once an evaluation's mean reaches this."
-    )
-    checkpoint: CheckpointConfig = Field(default_factory=CheckpointConfig)
-    name: str | None = Field(None, max_length=200)
-    tags: list[str] = Field(default_factory=list, max_length=20)
-    priority: int = Field(0, ge=-1000, le=1000, description="Higher runs first; ties in submission order.")
-    time_limit_seconds: float | None = Field(
-        None, gt=0, le=30 * 86400, description="Fail the job (code timeout) after this much training time."
-    )
+from rltrain_service.spec import JobSpec, StrictModel
 
 
 class ErrorInfo(BaseModel):
@@ -78,29 +30,19 @@ class Result(BaseModel):
     mean_return_last_100: float | None
 
 
-class JobPublic(BaseModel):
+class JobPublic(JobSpec):
+    """A job as the API shows it: its resolved spec (every option, defaults filled in) and its state."""
+
+    model_config = ConfigDict(frozen=False, strict=False, extra="forbid")
+
     id: str
     status: Literal["queued", "running", "paused", "succeeded", "failed", "cancelled"]
-    agent: str
-    env: str
-    env_kwargs: dict[str, Any]
-    hyperparameters: dict[str, Any]
-    seed: int
-    total_timesteps: int | None
-    total_episodes: int | None
-    eval: EvalConfig
-    stop_on_eval_return: float | None
-    checkpoint: CheckpointConfig
-    name: str | None
-    tags: list[str]
-    priority: int
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
     attempts: int
     cancel_requested: bool
     pause_requested: bool
-    time_limit_seconds: float | None
     running_seconds: float
     progress: Progress
     result: Result

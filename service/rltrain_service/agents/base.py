@@ -19,25 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from rltrain_service.agents.common import Hyperparameters
-
-
-@dataclass(frozen=True)
-class TrainingConfig:
-    """Everything a training run needs, already validated and with defaults resolved."""
-
-    agent: str
-    env: str
-    env_kwargs: dict[str, Any]
-    hyperparameters: dict[str, Any]
-    seed: int
-    total_timesteps: int | None = None
-    total_episodes: int | None = None
-    eval_every_timesteps: int | None = 5000
-    eval_episodes: int = 10
-    stop_on_eval_return: float | None = None
-    solved_return: float | None = None
-    checkpoint_every_timesteps: int | None = None
-    checkpoint_every_seconds: float | None = None  # of this run's training time
+from rltrain_service.spec import JobSpec
 
 
 class TrainingHooks(Protocol):
@@ -184,7 +166,7 @@ class TrainingContext:
 
     _POLL_SECONDS = 0.05
 
-    def __init__(self, config: TrainingConfig, hooks: TrainingHooks, make_env: Callable[[], gym.Env],
+    def __init__(self, config: JobSpec, hooks: TrainingHooks, make_env: Callable[[], gym.Env],
                  evaluate: Callable[[], tuple[float, float, float]],
                  save_checkpoint: Callable[[str, float | None], None]):
         self.config = config
@@ -199,8 +181,8 @@ class TrainingContext:
         self.best_eval_return: float | None = None
         self.solved = False
         self.stop_requested = False
-        self._next_eval = config.eval_every_timesteps or 0
-        self._next_checkpoint = config.checkpoint_every_timesteps or 0
+        self._next_eval = config.eval.every_timesteps or 0
+        self._next_checkpoint = config.checkpoint.every_timesteps or 0
         self._last_poll = time.monotonic()
         self._restart_checkpoint_clock()
         self._sps_mark = (time.monotonic(), 0)
@@ -233,7 +215,7 @@ class TrainingContext:
 
     def _restart_checkpoint_clock(self) -> None:
         """The next time-based periodic checkpoint falls due ``checkpoint_every_seconds`` from now."""
-        self._checkpoint_due_at = time.monotonic() + (self.config.checkpoint_every_seconds or 0.0)
+        self._checkpoint_due_at = time.monotonic() + (self.config.checkpoint.every_seconds or 0.0)
 
     @property
     def budget_used(self) -> float:
@@ -253,16 +235,16 @@ class TrainingContext:
     def step(self, n: int = 1) -> None:
         """Record ``n`` environment steps; evaluate, checkpoint and poll for a stop when due."""
         self.timesteps += n
-        c = self.config
-        if c.eval_every_timesteps and self.timesteps >= self._next_eval:
+        eval_every, checkpoint = self.config.eval.every_timesteps, self.config.checkpoint
+        if eval_every and self.timesteps >= self._next_eval:
             while self._next_eval <= self.timesteps:
-                self._next_eval += c.eval_every_timesteps
+                self._next_eval += eval_every
             self.evaluate()
         now = time.monotonic()
-        checkpoint_due = c.checkpoint_every_seconds is not None and now >= self._checkpoint_due_at
-        if c.checkpoint_every_timesteps and self.timesteps >= self._next_checkpoint:
+        checkpoint_due = checkpoint.every_seconds is not None and now >= self._checkpoint_due_at
+        if checkpoint.every_timesteps and self.timesteps >= self._next_checkpoint:
             while self._next_checkpoint <= self.timesteps:
-                self._next_checkpoint += c.checkpoint_every_timesteps
+                self._next_checkpoint += checkpoint.every_timesteps
             checkpoint_due = True
         if checkpoint_due:
             self._save_checkpoint("periodic", None)

@@ -1,4 +1,4 @@
-"""One training run from a ``TrainingConfig``: build the environments and the agent, learn, evaluate,
+"""One training run from a ``JobSpec``: build the environments and the agent, learn, evaluate,
 checkpoint. The worker calls ``run_training`` with its hooks; tests call it with in-memory hooks."""
 
 from __future__ import annotations
@@ -11,10 +11,11 @@ import numpy as np
 import torch
 
 from rltrain_service import __version__
-from rltrain_service.agents.base import Agent, TrainingConfig, TrainingContext, TrainingHooks, TrainingResult
+from rltrain_service.agents.base import Agent, TrainingContext, TrainingHooks, TrainingResult
 from rltrain_service.agents.common import evaluate_policy
 from rltrain_service.agents.registry import get_agent_class
 from rltrain_service.envs.catalog import get_env_entry, make_vec_env
+from rltrain_service.spec import JobSpec
 
 # Evaluation starts from its own seeds, far from the training env's, so the two never share episodes.
 EVAL_SEED_OFFSET = 1_000_003
@@ -36,8 +37,8 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed % 2**32)
 
 
-def build_agent(config: TrainingConfig) -> Agent:
-    """The agent a config describes, freshly initialised from its seed."""
+def build_agent(config: JobSpec) -> Agent:
+    """The agent a spec describes, freshly initialised from its seed."""
     cls = get_agent_class(config.agent)
     entry = get_env_entry(config.env)
     env = entry.make(config.env_kwargs)
@@ -48,7 +49,7 @@ def build_agent(config: TrainingConfig) -> Agent:
         env.close()
 
 
-def checkpoint_metadata(config: TrainingConfig, policy_spec: dict[str, Any],
+def checkpoint_metadata(config: JobSpec, policy_spec: dict[str, Any],
                         timestep: int, episode: int, kind: str, eval_return: float | None) -> dict[str, Any]:
     return {
         "agent": config.agent,
@@ -65,7 +66,7 @@ def checkpoint_metadata(config: TrainingConfig, policy_spec: dict[str, Any],
     }
 
 
-def run_training(config: TrainingConfig, hooks: TrainingHooks,
+def run_training(config: JobSpec, hooks: TrainingHooks,
                  resume: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None) -> TrainingResult:
     """Train to the end of the budget, a solved evaluation, or a stop request; return the outcome.
 
@@ -75,7 +76,7 @@ def run_training(config: TrainingConfig, hooks: TrainingHooks,
     seed_everything(config.seed)
     entry = get_env_entry(config.env)
     agent = build_agent(config)
-    eval_envs = make_vec_env(config.env, config.env_kwargs, config.eval_episodes)
+    eval_envs = make_vec_env(config.env, config.env_kwargs, config.eval.episodes)
     ctx: TrainingContext
 
     def evaluate() -> tuple[float, float, float]:
@@ -100,7 +101,7 @@ def run_training(config: TrainingConfig, hooks: TrainingHooks,
         if ctx.stop_requested and hooks.checkpoint_before_stop():
             save("periodic", None)
         if not ctx.stop_requested:
-            if config.eval_every_timesteps:
+            if config.eval.every_timesteps:
                 ctx.evaluate()
             save("final", ctx.last_eval_return)
     finally:

@@ -1,6 +1,7 @@
 """SQLAlchemy models: jobs, their event log (status changes, metrics, checkpoints, logs) and checkpoints.
 
-Checkpoint payloads live in the database too, so one SQLite file holds the whole state.
+Checkpoint bytes live in the database too (``checkpoint_blobs``, behind the checkpoint store), so one
+SQLite file holds the whole state.
 """
 
 from __future__ import annotations
@@ -22,8 +23,9 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    false,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, deferred, mapped_column
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 # SQLite only autoincrements an INTEGER PRIMARY KEY; PostgreSQL gets a 64-bit key.
 BigPK = BigInteger().with_variant(Integer(), "sqlite")
@@ -63,20 +65,9 @@ class Job(Base):
     status: Mapped[str] = mapped_column(String(16))
     agent: Mapped[str] = mapped_column(String(64))
     env: Mapped[str] = mapped_column(String(64))
-    env_kwargs: Mapped[dict[str, Any]] = mapped_column(JSON)
-    hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSON)
-    seed: Mapped[int] = mapped_column(BigInteger)
-    total_timesteps: Mapped[int | None] = mapped_column(BigInteger)
-    total_episodes: Mapped[int | None] = mapped_column(BigInteger)
-    eval_every_timesteps: Mapped[int | None] = mapped_column(BigInteger)
-    eval_episodes: Mapped[int] = mapped_column(Integer)
-    stop_on_eval_return: Mapped[float | None] = mapped_column(Float)
-    solved_return: Mapped[float | None] = mapped_column(Float)
-    checkpoint_every_timesteps: Mapped[int | None] = mapped_column(BigInteger)
-    checkpoint_every_seconds: Mapped[float | None] = mapped_column(Float)
-    checkpoint_keep_last: Mapped[int] = mapped_column(Integer)
-    name: Mapped[str | None] = mapped_column(String(200))
-    tags: Mapped[list[str]] = mapped_column(JSON)
+    # The resolved JobSpec (rltrain_service/spec.py), stored as it is; agent, env and priority are
+    # copies the queue and the listing query (written from the spec by jobs/store.py only).
+    spec: Mapped[dict[str, Any]] = mapped_column(JSON)
     priority: Mapped[int] = mapped_column(Integer)
 
     created_at: Mapped[datetime] = mapped_column(UTCDateTime)
@@ -105,7 +96,6 @@ class Job(Base):
 
     owner: Mapped[str] = mapped_column(String(100), default="local")
     pause_requested: Mapped[bool] = mapped_column(Boolean, default=False)
-    time_limit_seconds: Mapped[float | None] = mapped_column(Float)
     running_seconds: Mapped[float] = mapped_column(Float, default=0.0)
     idempotency_key: Mapped[str | None] = mapped_column(String(200))
     request_fingerprint: Mapped[str | None] = mapped_column(String(64))
@@ -131,6 +121,9 @@ class Event(Base):
     episode: Mapped[int | None] = mapped_column(BigInteger)
     time: Mapped[datetime] = mapped_column(UTCDateTime)
     data: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # A metric that an attempt wrote after the checkpoint the next attempt resumed from: left out of
+    # /metrics and the socket's replay by default, so a resumed job's history reads as one run.
+    superseded: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
 
     __table_args__ = (
         UniqueConstraint("job_id", "seq", name="uq_events_job_seq"),
@@ -151,7 +144,16 @@ class Checkpoint(Base):
     sha256: Mapped[str] = mapped_column(String(64))
     size_bytes: Mapped[int] = mapped_column(BigInteger)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime)
-    payload: Mapped[bytes] = deferred(mapped_column(LargeBinary))
+    event_seq: Mapped[int | None] = mapped_column(BigInteger)  # the seq of its checkpoint event
+
+
+class CheckpointBlob(Base):
+    """A checkpoint's bytes, as the database checkpoint store keeps them (jobs/checkpoint_store.py)."""
+
+    __tablename__ = "checkpoint_blobs"
+
+    checkpoint_id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class ApiKey(Base):

@@ -17,10 +17,11 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import Checkpoint, Job, utcnow
+from rltrain_service.db.models import Checkpoint, Event, Job, utcnow
+from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent, append_events
-from rltrain_service.jobs.status import JobStatus, check_transition
-from rltrain_service.jobs.views import checkpoint_public, status_event_data
+from rltrain_service.jobs.status import JobStatus, change_status
+from rltrain_service.jobs.views import checkpoint_public
 
 
 class LeaseLost(Exception):
@@ -49,24 +50,13 @@ def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
             .with_for_update(skip_locked=True)
         ).all()
         for job in expired:
-            worker = job.worker_id
-            job.lease_token = None
-            job.lease_expires_at = None
-            job.worker_id = None
+            note = NewEvent("log", {"level": "warning", "message": f"lease of worker {job.worker_id} expired"})
             if job.attempts >= max_attempts:
-                check_transition(job.status, JobStatus.FAILED)
-                job.status = JobStatus.FAILED
-                job.finished_at = utcnow()
-                job.error_code = "worker_lost"
-                job.error_message = f"the worker stopped heartbeating on each of {job.attempts} attempts"
+                change_status(session, job, JobStatus.FAILED, error_code="worker_lost",
+                              error_message=f"the worker stopped heartbeating on each of {job.attempts} attempts",
+                              events_before=[note])
             else:
-                check_transition(job.status, JobStatus.QUEUED)
-                job.status = JobStatus.QUEUED
-            session.flush()
-            append_events(session, job.id, [
-                NewEvent("log", {"level": "warning", "message": f"lease of worker {worker} expired"}),
-                NewEvent("status", status_event_data(job)),
-            ])
+                change_status(session, job, JobStatus.QUEUED, events_before=[note])
             moved.append(job.id)
     return moved
 
@@ -83,26 +73,23 @@ def claim_next_job(db: Database, worker_id: str, lease_seconds: float) -> Claim 
         ).first()
         if job is None:
             return None
-        check_transition(job.status, JobStatus.RUNNING)
         now = utcnow()
-        job.status = JobStatus.RUNNING
         job.attempts += 1
         job.worker_id = worker_id
         job.lease_token = secrets.token_hex(16)
         job.lease_expires_at = now + timedelta(seconds=lease_seconds)
         job.heartbeat_at = now
         job.started_at = job.started_at or now
-        session.flush()
-        append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+        change_status(session, job, JobStatus.RUNNING)
         return Claim(job.id, job.lease_token, job.attempts)
 
 
-def _held_by(claim: Claim) -> tuple:
+def _held_by(claim: Claim) -> tuple[Any, ...]:
     """The WHERE clause that matches the job's row only while ``claim`` holds it."""
     return Job.id == claim.job_id, Job.lease_token == claim.lease_token, Job.status == JobStatus.RUNNING
 
 
-def _held_job(session, claim: Claim) -> Job:
+def _held_job(session: Session, claim: Claim) -> Job:
     job = session.scalars(select(Job).where(*_held_by(claim)).with_for_update()).first()
     if job is None:
         raise LeaseLost(claim.job_id)
@@ -121,7 +108,6 @@ def load_claimed_job(db: Database, claim: Claim) -> Job:
 class HeartbeatReply:
     cancel_requested: bool
     pause_requested: bool
-    time_limit_seconds: float | None
 
 
 def heartbeat(db: Database, claim: Claim, lease_seconds: float, running_seconds: float | None = None) -> HeartbeatReply:
@@ -135,14 +121,14 @@ def heartbeat(db: Database, claim: Claim, lease_seconds: float, running_seconds:
         # running job: no ORM load of the row).
         row = session.execute(
             _update_held(claim).values(**values)
-            .returning(Job.cancel_requested, Job.pause_requested, Job.time_limit_seconds)
+            .returning(Job.cancel_requested, Job.pause_requested)
         ).first()
         if row is None:
             raise LeaseLost(claim.job_id)
-        return HeartbeatReply(bool(row[0]), bool(row[1]), row[2])
+        return HeartbeatReply(bool(row[0]), bool(row[1]))
 
 
-def _update_held(claim: Claim):
+def _update_held(claim: Claim) -> Any:
     """UPDATE of the job's row that matches only while ``claim`` holds it."""
     return update(Job.__table__).where(*_held_by(claim))
 
@@ -179,13 +165,13 @@ class ProgressUpdate:
     checkpoint: NewCheckpoint | None = None
 
 
-def record_progress(db: Database, claim: Claim, progress: ProgressUpdate) -> None:
+def record_progress(db: Database, store: CheckpointStore, claim: Claim, progress: ProgressUpdate) -> None:
     """Write a batch of events and the job's progress in one transaction."""
     with db.write() as session:
         # The progress UPDATE is also the lease check, and comes first: on PostgreSQL it locks the row.
-        if session.execute(_update_held(claim).values(**_progress_values(progress))).rowcount != 1:
+        if session.execute(_update_held(claim).values(**_progress_values(progress))).rowcount != 1:  # type: ignore[attr-defined]
             raise LeaseLost(claim.job_id)
-        _write_events(session, claim.job_id, progress)
+        _write_events(session, store, claim.job_id, progress)
 
 
 def _progress_values(progress: ProgressUpdate) -> dict[str, Any]:
@@ -196,63 +182,73 @@ def _progress_values(progress: ProgressUpdate) -> dict[str, Any]:
     return values
 
 
-def _write_events(session: Session, job_id: str, progress: ProgressUpdate) -> None:
+def _write_events(session: Session, store: CheckpointStore, job_id: str, progress: ProgressUpdate) -> None:
     if progress.checkpoint is not None:
-        _store_checkpoint(session, job_id, progress.checkpoint)
+        _store_checkpoint(session, store, job_id, progress.checkpoint)
     append_events(session, job_id, progress.events)
 
 
-def save_checkpoint(db: Database, claim: Claim, checkpoint: NewCheckpoint) -> dict[str, Any]:
+def save_checkpoint(db: Database, store: CheckpointStore, claim: Claim, checkpoint: NewCheckpoint) -> dict[str, Any]:
     """Store a checkpoint (with the metrics written before it) and prune old ones, atomically; return
     its public view."""
     with db.write() as session:
         _check_held(session, claim)
-        return _store_checkpoint(session, claim.job_id, checkpoint)
+        return _store_checkpoint(session, store, claim.job_id, checkpoint)
 
 
-def _store_checkpoint(session: Session, job_id: str, new: NewCheckpoint) -> dict[str, Any]:
+def _store_checkpoint(session: Session, store: CheckpointStore, job_id: str, new: NewCheckpoint) -> dict[str, Any]:
     """Kept: the ``keep_last`` newest periodic checkpoints, the newest best, and every final."""
     if new.kind in ("periodic", "best"):
         keep = new.keep_last if new.kind == "periodic" else 1
         # Before the new one is added: of the stored ones, all but the newest keep - 1 go.
-        stale = (select(Checkpoint.pk).where(Checkpoint.job_id == job_id, Checkpoint.kind == new.kind)
-                 .order_by(Checkpoint.pk.desc()).offset(keep - 1))
-        session.execute(delete(Checkpoint.__table__).where(Checkpoint.pk.in_(stale.scalar_subquery())))
-    row = {
-        "id": f"ckpt_{secrets.token_hex(8)}", "job_id": job_id, "kind": new.kind, "timestep": new.timestep,
-        "episode": new.episode, "eval_return": new.eval_return, "sha256": hashlib.sha256(new.payload).hexdigest(),
-        "size_bytes": len(new.payload), "created_at": utcnow(),
-    }
-    session.execute(insert(Checkpoint.__table__), [{**row, "payload": new.payload}])
-    public = checkpoint_public(Checkpoint(**row))
-    # The metrics written before it, then the checkpoint event, in one insert.
-    append_events(session, job_id, [*new.pending, NewEvent("checkpoint", public)])
+        stale = list(session.scalars(
+            select(Checkpoint.id).where(Checkpoint.job_id == job_id, Checkpoint.kind == new.kind)
+            .order_by(Checkpoint.pk.desc()).offset(keep - 1)))
+        if stale:
+            store.delete(session, stale)
+            session.execute(delete(Checkpoint.__table__).where(Checkpoint.id.in_(stale)))
+    checkpoint = Checkpoint(
+        id=f"ckpt_{secrets.token_hex(8)}", job_id=job_id, kind=new.kind, timestep=new.timestep,
+        episode=new.episode, eval_return=new.eval_return, sha256=hashlib.sha256(new.payload).hexdigest(),
+        size_bytes=len(new.payload), created_at=utcnow(),
+    )
+    public = checkpoint_public(checkpoint)
+    # The metrics written before it, then the checkpoint event, in one insert; the row records the
+    # event's seq, which is where a job resumed from it picks its history up.
+    checkpoint.event_seq = append_events(session, job_id, [*new.pending, NewEvent("checkpoint", public)])
+    store.put(session, checkpoint.id, new.payload)
+    row = {c.name: getattr(checkpoint, c.key) for c in Checkpoint.__table__.columns if c.key != "pk"}
+    session.execute(insert(Checkpoint.__table__), [row])
     return public
 
 
-def finish_job(db: Database, claim: Claim, status: JobStatus, *, error_code: str | None = None,
-               error_message: str | None = None, progress: ProgressUpdate | None = None) -> None:
-    """Move the job to a terminal status (or back to queued), after its last ``progress``, with the
-    status event last: one transaction, so followers get the last metrics and the end in one read."""
+def finish_job(db: Database, store: CheckpointStore, claim: Claim, status: JobStatus, *,
+               error_code: str | None = None, error_message: str | None = None,
+               progress: ProgressUpdate | None = None) -> None:
+    """Move the job to a terminal status (or paused, or back to queued), after its last ``progress``,
+    with the status event last: one transaction, so followers get the last metrics and the end in one read."""
     with db.write() as session:
         job = _held_job(session, claim)
-        check_transition(job.status, status)
         if progress is not None:
             for key, value in _progress_values(progress).items():
                 setattr(job, key, value)
-            _write_events(session, job.id, progress)
-        job.status = status
-        job.lease_token = None
-        job.lease_expires_at = None
-        job.worker_id = None
-        if status == JobStatus.PAUSED:
-            job.pause_requested = False
-        if status.is_terminal():
-            job.finished_at = utcnow()
-            job.error_code = error_code
-            job.error_message = error_message[:4000] if error_message else None
-        session.flush()
-        append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+            _write_events(session, store, job.id, progress)
+        change_status(session, job, status, error_code=error_code, error_message=error_message)
+
+
+def supersede_metrics_after(db: Database, claim: Claim, seq: int, message: str) -> int:
+    """Mark the metrics after ``seq`` (what earlier attempts wrote past the checkpoint this one resumes
+    from) superseded, and log ``message``; return how many were marked."""
+    with db.write() as session:
+        _check_held(session, claim)
+        marked = session.execute(
+            update(Event.__table__)
+            .where(Event.job_id == claim.job_id, Event.type == "metric", Event.seq > seq, Event.superseded.is_(False))
+            .values(superseded=True)
+        ).rowcount  # type: ignore[attr-defined]
+        append_events(session, claim.job_id, [NewEvent("log", {
+            "level": "info", "message": message, "superseded_after_seq": seq, "superseded_metrics": marked})])
+        return int(marked)
 
 
 def add_log(db: Database, job_id: str, level: str, message: str) -> None:

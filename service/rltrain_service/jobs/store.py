@@ -13,11 +13,11 @@ from sqlalchemy.exc import IntegrityError
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint, Job, utcnow
 from rltrain_service.errors import Conflict, NotFound, RateLimited, ValidationFailed
+from rltrain_service.jobs.checkpoint_store import CorruptCheckpoint, checkpoint_store, read_verified
 from rltrain_service.jobs.events import NewEvent, append_events
-from rltrain_service.jobs.spec import ResolvedJob
-from rltrain_service.jobs.status import JobStatus, check_transition
+from rltrain_service.jobs.status import JobStatus, change_status
 from rltrain_service.jobs.views import status_event_data
-from rltrain_service.schemas import JobCreate
+from rltrain_service.spec import JobCreate, JobSpec
 
 
 def new_id(prefix: str) -> str:
@@ -49,49 +49,29 @@ def active_jobs(db: Database, owner: str) -> int:
             Job.owner == owner, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED])))
 
 
-def create_job(db: Database, spec: JobCreate, resolved: ResolvedJob, *, owner: str = "local",
+def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None,
+                fingerprint_: str | None = None) -> Job:
+    """A queued job's row for ``spec``: the one place a spec becomes columns."""
+    return Job(
+        id=new_id("job"), status=JobStatus.QUEUED, spec=spec.model_dump(mode="json"),
+        agent=spec.agent, env=spec.env, priority=spec.priority,
+        created_at=utcnow(), attempts=0, cancel_requested=False, pause_requested=False,
+        progress_timesteps=0, progress_episodes=0, solved=False, last_seq=0, running_seconds=0.0,
+        owner=owner, idempotency_key=idempotency_key, request_fingerprint=fingerprint_,
+    )
+
+
+def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = "local",
                idempotency_key: str | None = None, max_active: int | None = None) -> tuple[Job, bool]:
-    """Store a validated job as queued, with its first status event; returns (job, created).
+    """Store a resolved job as queued, with its first status event; returns (job, created).
 
     Two concurrent requests with one Idempotency-Key meet at the unique index: the loser gets the
     winner's job.
     """
     if max_active is not None and active_jobs(db, owner) >= max_active:
         raise RateLimited(f"user '{owner}' already has {max_active} queued, running or paused jobs", 30)
-    job = Job(
-        id=new_id("job"),
-        status=JobStatus.QUEUED,
-        agent=resolved.agent,
-        env=resolved.env,
-        env_kwargs=resolved.env_kwargs,
-        hyperparameters=resolved.hyperparameters,
-        seed=resolved.seed,
-        total_timesteps=spec.total_timesteps,
-        total_episodes=spec.total_episodes,
-        eval_every_timesteps=spec.eval.every_timesteps,
-        eval_episodes=spec.eval.episodes,
-        stop_on_eval_return=spec.stop_on_eval_return,
-        solved_return=resolved.solved_return,
-        checkpoint_every_timesteps=spec.checkpoint.every_timesteps,
-        checkpoint_every_seconds=spec.checkpoint.every_seconds,
-        checkpoint_keep_last=spec.checkpoint.keep_last,
-        name=spec.name,
-        tags=list(spec.tags),
-        priority=spec.priority,
-        created_at=utcnow(),
-        attempts=0,
-        cancel_requested=False,
-        progress_timesteps=0,
-        progress_episodes=0,
-        solved=False,
-        last_seq=0,
-        owner=owner,
-        pause_requested=False,
-        time_limit_seconds=spec.time_limit_seconds,
-        running_seconds=0.0,
-        idempotency_key=idempotency_key,
-        request_fingerprint=fingerprint(spec) if idempotency_key else None,
-    )
+    job = new_job_row(spec, owner=owner, idempotency_key=idempotency_key,
+                      fingerprint_=fingerprint(request) if idempotency_key else None)
     try:
         with db.write() as session:
             session.add(job)
@@ -100,7 +80,7 @@ def create_job(db: Database, spec: JobCreate, resolved: ResolvedJob, *, owner: s
     except IntegrityError:
         if idempotency_key is None:
             raise
-        existing = find_idempotent(db, owner, idempotency_key, spec)
+        existing = find_idempotent(db, owner, idempotency_key, request)
         if existing is None:
             raise
         return existing, False
@@ -121,16 +101,6 @@ def _owned_for_update(session, job_id: str, owner: str | None) -> Job:
     if job is None or (owner is not None and job.owner != owner):
         raise NotFound(f"job '{job_id}' not found")
     return job
-
-
-def _move(session, job: Job, status: JobStatus) -> None:
-    check_transition(job.status, status)
-    job.status = status
-    if status.is_terminal():
-        job.finished_at = utcnow()
-        job.lease_token = None
-    session.flush()
-    append_events(session, job.id, [NewEvent("status", status_event_data(job))])
 
 
 def _encode_cursor(pk: int) -> str:
@@ -174,7 +144,7 @@ def request_cancel(db: Database, job_id: str, owner: str | None = None) -> Job:
         if JobStatus(job.status).is_terminal():
             raise Conflict(f"job '{job_id}' already {job.status}", detail={"status": job.status})
         if job.status in (JobStatus.QUEUED, JobStatus.PAUSED):
-            _move(session, job, JobStatus.CANCELLED)
+            change_status(session, job, JobStatus.CANCELLED)
         else:
             job.cancel_requested = True
     return job
@@ -185,7 +155,7 @@ def request_pause(db: Database, job_id: str, owner: str | None = None) -> Job:
     with db.write() as session:
         job = _owned_for_update(session, job_id, owner)
         if job.status == JobStatus.QUEUED:
-            _move(session, job, JobStatus.PAUSED)
+            change_status(session, job, JobStatus.PAUSED)
         elif job.status == JobStatus.RUNNING:
             job.pause_requested = True
         elif job.status != JobStatus.PAUSED:
@@ -202,8 +172,7 @@ def resume(db: Database, job_id: str, owner: str | None = None) -> Job:
             return job
         if job.status != JobStatus.PAUSED:
             raise Conflict(f"job '{job_id}' is {job.status}, not paused", detail={"status": job.status})
-        job.pause_requested = False
-        _move(session, job, JobStatus.QUEUED)
+        change_status(session, job, JobStatus.QUEUED)
     return job
 
 
@@ -214,7 +183,7 @@ def list_checkpoints(db: Database, job_id: str, owner: str | None = None) -> lis
 
 
 def get_checkpoint(db: Database, job_id: str, ref: str, owner: str | None = None) -> Checkpoint:
-    """A checkpoint by id, or ``best`` (highest eval return) or ``latest`` (most recent)."""
+    """A checkpoint's row by id, or ``best`` (highest eval return) or ``latest`` (most recent)."""
     get_job(db, job_id, owner)
     query = select(Checkpoint).where(Checkpoint.job_id == job_id)
     if ref == "latest":
@@ -227,16 +196,14 @@ def get_checkpoint(db: Database, job_id: str, ref: str, owner: str | None = None
         query = query.where(Checkpoint.id == ref)
     with db.read() as session:
         checkpoint = session.scalars(query.limit(1)).first()
-        if checkpoint is not None:
-            _ = checkpoint.payload  # load the deferred bytes while the session is open
     if checkpoint is None:
         raise NotFound(f"job '{job_id}' has no checkpoint '{ref}'")
     return checkpoint
 
 
-def verify_payload(checkpoint: Checkpoint) -> bytes:
-    """The checkpoint's bytes, after checking them against the recorded sha256."""
-    payload = checkpoint.payload
-    if hashlib.sha256(payload).hexdigest() != checkpoint.sha256:
-        raise Conflict(f"checkpoint '{checkpoint.id}' is corrupt (sha256 mismatch)")
-    return payload
+def checkpoint_bytes(db: Database, checkpoint: Checkpoint) -> bytes:
+    """The checkpoint's bytes from the checkpoint store, checked against its sha256 (409 when corrupt)."""
+    try:
+        return read_verified(checkpoint_store(db), checkpoint.id, checkpoint.sha256)
+    except CorruptCheckpoint as exc:
+        raise Conflict(str(exc)) from None

@@ -8,18 +8,19 @@ from rltrain_service.db.models import Checkpoint, Job
 
 
 def job_progress(job: Job) -> dict[str, Any]:
+    total_timesteps, total_episodes = job.spec.get("total_timesteps"), job.spec.get("total_episodes")
     fractions = []
-    if job.total_timesteps:
-        fractions.append(job.progress_timesteps / job.total_timesteps)
-    if job.total_episodes:
-        fractions.append(job.progress_episodes / job.total_episodes)
+    if total_timesteps:
+        fractions.append(job.progress_timesteps / total_timesteps)
+    if total_episodes:
+        fractions.append(job.progress_episodes / total_episodes)
     fraction = min(max(fractions, default=0.0), 1.0)
     if job.status == "succeeded":
         fraction = 1.0
     eta = None
     running = job.status == "running"
-    if running and job.total_timesteps and job.steps_per_second:
-        eta = max(job.total_timesteps - job.progress_timesteps, 0) / job.steps_per_second
+    if running and total_timesteps and job.steps_per_second:
+        eta = max(total_timesteps - job.progress_timesteps, 0) / job.steps_per_second
     elif running and job.started_at and job.progress_updated_at and fraction > 0:
         elapsed = (job.progress_updated_at - job.started_at).total_seconds()
         eta = elapsed * (1 - fraction) / fraction
@@ -39,30 +40,17 @@ def job_error(job: Job) -> dict[str, str] | None:
 
 
 def job_public(job: Job) -> dict[str, Any]:
+    """The JobPublic of a stored job: its spec as stored, then its state."""
     return {
+        **job.spec,
         "id": job.id,
         "status": job.status,
-        "agent": job.agent,
-        "env": job.env,
-        "env_kwargs": job.env_kwargs,
-        "hyperparameters": job.hyperparameters,
-        "seed": job.seed,
-        "total_timesteps": job.total_timesteps,
-        "total_episodes": job.total_episodes,
-        "eval": {"every_timesteps": job.eval_every_timesteps, "episodes": job.eval_episodes},
-        "stop_on_eval_return": job.stop_on_eval_return,
-        "checkpoint": {"every_timesteps": job.checkpoint_every_timesteps,
-                       "every_seconds": job.checkpoint_every_seconds, "keep_last": job.checkpoint_keep_last},
-        "name": job.name,
-        "tags": job.tags,
-        "priority": job.priority,
         "created_at": job.created_at,
         "started_at": job.started_at,
         "finished_at": job.finished_at,
         "attempts": job.attempts,
         "cancel_requested": job.cancel_requested,
         "pause_requested": job.pause_requested,
-        "time_limit_seconds": job.time_limit_seconds,
         "running_seconds": job.running_seconds,
         "progress": job_progress(job),
         "result": {

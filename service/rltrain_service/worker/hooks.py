@@ -10,10 +10,12 @@ from typing import Any
 
 import numpy as np
 
-from rltrain._checkpoint import write_checkpoint
+from rltrain.checkpoint import write_checkpoint
 from rltrain_service.db.engine import Database
+from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent
 from rltrain_service.jobs.queue import Claim, NewCheckpoint, ProgressUpdate, record_progress, save_checkpoint
+from rltrain_service.jobs.status import StopReason
 
 MAX_BATCH = 500
 
@@ -21,14 +23,15 @@ MAX_BATCH = 500
 class JobHooks:
     """Buffers metrics and flushes them with the job's progress every ``flush_interval`` seconds."""
 
-    def __init__(self, db: Database, claim: Claim, flush_interval: float, keep_last: int,
+    def __init__(self, db: Database, store: CheckpointStore, claim: Claim, flush_interval: float, keep_last: int,
                  stop: threading.Event):
         self.db = db
+        self.store = store
         self.claim = claim
         self.flush_interval = flush_interval
         self.keep_last = keep_last
         self.stop = stop
-        self.stop_reason: str | None = None  # cancel | pause | timeout | shutdown | lease_lost
+        self.stop_reason: StopReason | None = None
         self.pending: list[NewEvent] = []
         self.timesteps = 0
         self.episodes = 0
@@ -61,17 +64,18 @@ class JobHooks:
     def should_stop(self) -> bool:
         return self.stop.is_set()
 
-    def request_stop(self, reason: str) -> None:
+    def request_stop(self, reason: StopReason) -> None:
+        """Stop training at its next poll; the first reason given is the one that counts."""
         if self.stop_reason is None:
             self.stop_reason = reason
         self.stop.set()
 
     def checkpoint_before_stop(self) -> bool:
-        return self.stop_reason in ("shutdown", "pause")
+        return self.stop_reason is not None and self.stop_reason.checkpoints_first
 
     def flush(self) -> None:
         """Write the buffered metrics, a waiting best checkpoint and the job's progress, in one transaction."""
-        record_progress(self.db, self.claim, self.take_progress())
+        record_progress(self.db, self.store, self.claim, self.take_progress())
 
     def take_progress(self) -> ProgressUpdate:
         """What the next write should carry: the buffered events, a waiting best checkpoint and the job's
@@ -94,19 +98,21 @@ class JobHooks:
                    tensors: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
         """Store a checkpoint. A ``best`` one waits for the next flush, like the metrics: a run that keeps
         improving makes one every evaluation, and only the newest of them is kept anyway."""
-        checkpoint = {"kind": kind, "timestep": timestep, "episode": episode, "eval_return": eval_return,
-                      "payload": write_checkpoint(tensors, metadata)}  # serialised now: tensors may be views
+        payload = write_checkpoint(tensors, metadata)  # serialised now: the tensors may be views
+
+        def new(pending: list[NewEvent]) -> NewCheckpoint:
+            return NewCheckpoint(kind, timestep, episode, eval_return, payload, self.keep_last, pending)
+
         if kind == "best":
             earlier = self._best.pending if self._best is not None else []  # a superseded best keeps its events
-            self._best = NewCheckpoint(**checkpoint, keep_last=self.keep_last, pending=earlier + self.pending)
+            self._best = new(earlier + self.pending)
             self.pending = []
             return
         self._write_best()
-        save_checkpoint(self.db, self.claim, NewCheckpoint(**checkpoint, keep_last=self.keep_last,
-                                                           pending=self.pending))
+        save_checkpoint(self.db, self.store, self.claim, new(self.pending))
         self.pending = []
 
     def _write_best(self) -> None:
         if self._best is not None:
             best, self._best = self._best, None
-            save_checkpoint(self.db, self.claim, best)
+            save_checkpoint(self.db, self.store, self.claim, best)

@@ -2,47 +2,60 @@
 
 from __future__ import annotations
 
-import hashlib
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from sqlalchemy import select
 
-from rltrain._checkpoint import CheckpointFormatError, read_checkpoint
+from rltrain.checkpoint import CheckpointFormatError, read_checkpoint
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint
+from rltrain_service.jobs.checkpoint_store import CheckpointStore, CorruptCheckpoint, read_verified
 from rltrain_service.jobs.queue import add_log
 
 log = logging.getLogger("rltrain.worker")
 
 
-def latest_resume_point(db: Database, job_id: str) -> tuple[str, dict[str, np.ndarray], dict[str, Any]] | None:
-    """(checkpoint id, tensors, metadata) of the newest good checkpoint with training state, or None.
+@dataclass(frozen=True)
+class ResumePoint:
+    checkpoint_id: str
+    event_seq: int | None  # the seq of its checkpoint event: the history after it was the lost attempt's
+    tensors: dict[str, np.ndarray]
+    metadata: dict[str, Any]
+
+    @property
+    def timesteps(self) -> int:
+        return int(self.metadata["context"]["timesteps"])
+
+    @property
+    def episodes(self) -> int:
+        return int(self.metadata["context"]["episodes"])
+
+
+def latest_resume_point(db: Database, store: CheckpointStore, job_id: str) -> ResumePoint | None:
+    """The newest good checkpoint with training state, or None.
 
     A checkpoint whose bytes do not match its sha256, or that does not decode, is skipped (and the
     skip is logged to the job's events); the one before it is used instead.
     """
     with db.read() as session:
         rows = session.execute(
-            select(Checkpoint.pk, Checkpoint.id, Checkpoint.sha256).where(Checkpoint.job_id == job_id)
+            select(Checkpoint.id, Checkpoint.sha256, Checkpoint.event_seq).where(Checkpoint.job_id == job_id)
             .order_by(Checkpoint.timestep.desc(), Checkpoint.pk.desc())
         ).all()
-    for pk, checkpoint_id, sha256 in rows:
-        with db.read() as session:
-            payload = session.scalar(select(Checkpoint.payload).where(Checkpoint.pk == pk))
-        if payload is None:
-            continue
-        if hashlib.sha256(payload).hexdigest() != sha256:
-            _skip(db, job_id, checkpoint_id, "its bytes do not match the recorded sha256")
-            continue
+    for checkpoint_id, sha256, event_seq in rows:
         try:
-            checkpoint = read_checkpoint(payload)
+            checkpoint = read_checkpoint(read_verified(store, checkpoint_id, sha256))
+        except CorruptCheckpoint as exc:
+            _skip(db, job_id, checkpoint_id, exc.why)
+            continue
         except CheckpointFormatError as exc:
             _skip(db, job_id, checkpoint_id, str(exc))
             continue
         if "context" in checkpoint.metadata and "state" in checkpoint.metadata:
-            return checkpoint_id, checkpoint.tensors, checkpoint.metadata
+            return ResumePoint(checkpoint_id, event_seq, checkpoint.tensors, checkpoint.metadata)
     return None
 
 

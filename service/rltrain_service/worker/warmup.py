@@ -10,13 +10,17 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Any
 
-from rltrain._checkpoint import write_checkpoint
-from rltrain_service.agents.base import NullHooks, TrainingConfig
+import numpy as np
+
+from rltrain.checkpoint import write_checkpoint
+from rltrain_service.agents.base import NullHooks
 from rltrain_service.agents.registry import AGENTS
 from rltrain_service.agents.trainer import run_training
 from rltrain_service.envs.catalog import env_spaces
-from rltrain_service.jobs.spec import resolve_hyperparameters
+from rltrain_service.jobs.resolve import resolve_hyperparameters
+from rltrain_service.spec import CheckpointConfig, EvalConfig, JobSpec
 
 log = logging.getLogger("rltrain.workers")
 
@@ -26,7 +30,8 @@ WARM_UP_RUNS = [("ppo", "CartPole-v1", 1200), ("a2c", "CartPole-v1", 200), ("rei
 
 
 class _DiscardingHooks(NullHooks):
-    def checkpoint(self, kind, timestep, episode, eval_return, tensors, metadata):
+    def checkpoint(self, kind: str, timestep: int, episode: int, eval_return: float | None,
+                   tensors: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
         write_checkpoint(tensors, metadata)  # serialised as a job's would be, then dropped
 
 
@@ -34,12 +39,13 @@ def warm_up() -> float:
     """Train each of ``WARM_UP_RUNS`` briefly, evaluations and checkpoints included; return the seconds."""
     started = time.perf_counter()
     for agent, env, steps in WARM_UP_RUNS:
-        hyperparameters = resolve_hyperparameters(AGENTS[agent], env, {}, env_spaces(env)[0])
+        hyperparameters = resolve_hyperparameters(AGENTS[agent], env, {}, env_spaces(env)[0]).model_dump(mode="json")
         if agent == "dqn":
             hyperparameters = {**hyperparameters, "learning_starts": 100, "train_freq": 100, "gradient_steps": 2}
-        config = TrainingConfig(agent, env, {}, hyperparameters, seed=0, total_timesteps=steps,
-                                eval_every_timesteps=steps // 2, eval_episodes=2, checkpoint_every_timesteps=steps // 2)
-        run_training(config, _DiscardingHooks())
+        spec = JobSpec(agent=agent, env=env, hyperparameters=hyperparameters, seed=0, total_timesteps=steps,
+                       eval=EvalConfig(every_timesteps=steps // 2, episodes=2),
+                       checkpoint=CheckpointConfig(every_timesteps=steps // 2, every_seconds=None))
+        run_training(spec, _DiscardingHooks())
     seconds = time.perf_counter() - started
     log.info("warm-up took %.2f s", seconds)
     return seconds

@@ -9,9 +9,10 @@ import numpy as np
 from fastapi import APIRouter, Query, Response
 from gymnasium import spaces
 
-from rltrain._checkpoint import CheckpointFormatError
-from rltrain._policy import Policy
+from rltrain.checkpoint import CheckpointFormatError
+from rltrain.policy import Policy
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
+from rltrain_service.db.engine import Database
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.envs.gridworld import ACTION_NAMES
 from rltrain_service.errors import Conflict, ValidationFailed
@@ -27,9 +28,9 @@ def _policy(checkpoint_id: str, sha256: str, payload: bytes) -> Policy:
     return Policy.from_bytes(payload)
 
 
-def load_policy(db, job_id: str, ref: str, owner: str) -> tuple[str, Policy]:
+def load_policy(db: Database, job_id: str, ref: str, owner: str) -> tuple[str, Policy]:
     checkpoint = store.get_checkpoint(db, job_id, ref, owner)
-    payload = store.verify_payload(checkpoint)
+    payload = store.checkpoint_bytes(db, checkpoint)
     try:
         return checkpoint.id, _policy(checkpoint.id, checkpoint.sha256, payload)
     except CheckpointFormatError as exc:
@@ -49,7 +50,7 @@ def list_checkpoints(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> d
 def download_checkpoint(job_id: str, checkpoint_id: str, db: DatabaseDep, principal: PrincipalDep) -> Response:
     """The checkpoint file (safetensors with JSON metadata); ``checkpoint_id`` may be ``best`` or ``latest``."""
     checkpoint = store.get_checkpoint(db, job_id, checkpoint_id, principal.user)
-    payload = store.verify_payload(checkpoint)
+    payload = store.checkpoint_bytes(db, checkpoint)
     headers = {
         "Content-Disposition": f'attachment; filename="{job_id}-{checkpoint.id}.safetensors"',
         "X-Checkpoint-Id": checkpoint.id,
@@ -84,7 +85,7 @@ def predict(job_id: str, body: PredictRequest, db: DatabaseDep, settings: Settin
     if len(body.observations) > settings.max_predict_observations:
         raise ValidationFailed.at(["observations"], f"at most {settings.max_predict_observations} per request")
     job = store.get_job(db, job_id, principal.user)
-    observation_space, _ = env_spaces(job.env, job.env_kwargs)
+    observation_space, _ = env_spaces(job.env, job.spec["env_kwargs"])
     observations = [_check_observation(observation_space, o, i) for i, o in enumerate(body.observations)]
     checkpoint_id, policy = load_policy(db, job_id, body.checkpoint, principal.user)
     return {"actions": policy.act_batch(observations), "checkpoint_id": checkpoint_id}
@@ -102,7 +103,7 @@ def tabular_policy(job_id: str, db: DatabaseDep, principal: PrincipalDep,
     greedy = [int(a) for a in table.argmax(axis=1)]
     grid = None
     if job.env == "GridWorld-v0":
-        size = int(job.env_kwargs.get("size", 4))
+        size = int(job.spec["env_kwargs"].get("size", 4))
         grid = [["goal" if (r, c) == (size - 1, size - 1) else ACTION_NAMES[greedy[r * size + c]]
                  for c in range(size)] for r in range(size)]
     return {"checkpoint_id": checkpoint_id, "q_values": table.tolist(), "greedy_actions": greedy, "grid": grid}

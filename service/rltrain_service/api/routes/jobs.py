@@ -10,9 +10,10 @@ from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.db.models import Event
 from rltrain_service.jobs import store
 from rltrain_service.jobs.events import events_after, metric_public
-from rltrain_service.jobs.spec import resolve_job
+from rltrain_service.jobs.resolve import resolve_job
 from rltrain_service.jobs.views import job_public
-from rltrain_service.schemas import JobCreate, JobPublic, JobsPublic, MetricsPublic
+from rltrain_service.schemas import JobPublic, JobsPublic, MetricsPublic
+from rltrain_service.spec import JobCreate
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -34,8 +35,8 @@ def create_job(
             response.headers["Idempotent-Replayed"] = "true"
             return job_public(existing)
     request.app.state.submission_limiter.check(principal.user)
-    resolved = resolve_job(spec, settings)
-    job, created = store.create_job(db, spec, resolved, owner=principal.user, idempotency_key=idempotency_key,
+    job, created = store.create_job(db, spec, resolve_job(spec, settings), owner=principal.user,
+                                    idempotency_key=idempotency_key,
                                     max_active=settings.max_active_jobs_per_user)
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
     if created:

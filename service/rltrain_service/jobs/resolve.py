@@ -1,4 +1,4 @@
-"""Validate a submitted job against the catalogues and resolve every default.
+"""Resolve a submitted job: validate it against the catalogues and limits, fill in every default.
 
 Nothing here trusts the request: the environment id must be on the allow-list, its kwargs pass its
 model, the agent must exist and handle the env's spaces, and every hyperparameter is typed, bounded
@@ -9,33 +9,21 @@ from __future__ import annotations
 
 import difflib
 import secrets
-from dataclasses import dataclass
 from typing import Any
 
 from pydantic import ValidationError
 
-from rltrain_service.agents.base import Agent, TrainingConfig
+from rltrain_service.agents.base import Agent
+from rltrain_service.agents.common import Hyperparameters
 from rltrain_service.agents.registry import UnknownAgent, get_agent_class
 from rltrain_service.envs.catalog import UnknownEnvironment, env_spaces, get_env_entry
 from rltrain_service.errors import ValidationFailed, describe_pydantic_errors
-from rltrain_service.schemas import JobCreate
 from rltrain_service.settings import Settings
-
-
-@dataclass(frozen=True)
-class ResolvedJob:
-    """A job spec with every default filled in, ready to store."""
-
-    agent: str
-    env: str
-    env_kwargs: dict[str, Any]
-    hyperparameters: dict[str, Any]
-    seed: int
-    solved_return: float | None
+from rltrain_service.spec import JobCreate, JobSpec
 
 
 def resolve_hyperparameters(cls: type[Agent], env_id: str, given: dict[str, Any],
-                            observation_space: Any) -> dict[str, Any]:
+                            observation_space: Any) -> Hyperparameters:
     """Tuned env defaults under the user's values, validated; raises ValidationFailed naming the field."""
     fields = cls.Hyperparameters.model_fields
     for key in given:
@@ -54,11 +42,11 @@ def resolve_hyperparameters(cls: type[Agent], env_id: str, given: dict[str, Any]
     except ValueError as exc:
         field, _, message = str(exc).partition(": ")
         raise ValidationFailed.at(["hyperparameters", field], message or str(exc)) from None
-    return hp.model_dump(mode="json")
+    return hp
 
 
-def resolve_job(spec: JobCreate, settings: Settings) -> ResolvedJob:
-    """Check a JobCreate against catalogues and limits; return what to store, or raise ValidationFailed."""
+def resolve_job(spec: JobCreate, settings: Settings) -> JobSpec:
+    """Check a JobCreate against catalogues and limits; return the spec to store, or raise ValidationFailed."""
     try:
         entry = get_env_entry(spec.env)
     except UnknownEnvironment as exc:
@@ -77,8 +65,7 @@ def resolve_job(spec: JobCreate, settings: Settings) -> ResolvedJob:
         raise ValidationFailed.at(["agent"], f"{reason} ({spec.env} has {type(observation_space).__name__} "
                                              f"observations and {type(action_space).__name__} actions)")
     hyperparameters = resolve_hyperparameters(cls, spec.env, spec.hyperparameters, observation_space)
-    memory, parameters = cls.estimate_resources(cls.Hyperparameters.model_validate(hyperparameters),
-                                                observation_space, action_space)
+    memory, parameters = cls.estimate_resources(hyperparameters, observation_space, action_space)
     if memory > settings.max_replay_buffer_bytes:
         raise ValidationFailed.at(["hyperparameters", "buffer_size"],
                                   f"the replay buffer would need about {memory / 2**20:,.0f} MiB; the limit is "
@@ -101,23 +88,6 @@ def resolve_job(spec: JobCreate, settings: Settings) -> ResolvedJob:
             raise ValidationFailed.at(loc, "at most 200 printable characters")
 
     seed = spec.seed if spec.seed is not None else secrets.randbelow(2**31)
-    return ResolvedJob(spec.agent, spec.env, env_kwargs, hyperparameters, seed, entry.solved_return)
-
-
-def training_config(job: Any) -> TrainingConfig:
-    """The TrainingConfig of a stored job row."""
-    return TrainingConfig(
-        agent=job.agent,
-        env=job.env,
-        env_kwargs=dict(job.env_kwargs),
-        hyperparameters=dict(job.hyperparameters),
-        seed=int(job.seed),
-        total_timesteps=job.total_timesteps,
-        total_episodes=job.total_episodes,
-        eval_every_timesteps=job.eval_every_timesteps,
-        eval_episodes=job.eval_episodes,
-        stop_on_eval_return=job.stop_on_eval_return,
-        solved_return=job.solved_return,
-        checkpoint_every_timesteps=job.checkpoint_every_timesteps,
-        checkpoint_every_seconds=job.checkpoint_every_seconds,
-    )
+    return JobSpec.model_validate({**dict(spec), "env_kwargs": env_kwargs, "seed": seed,
+                                   "hyperparameters": hyperparameters.model_dump(mode="json"),
+                                   "solved_return": entry.solved_return})

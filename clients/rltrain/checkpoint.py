@@ -1,7 +1,13 @@
-"""rltrain's checkpoint file: a safetensors file whose header metadata holds one JSON document.
+"""rltrain's checkpoint file format (public): a safetensors file whose header metadata holds one JSON
+document.
 
 Data only: tensors are raw arrays, the metadata is JSON under the ``rltrain`` key. Nothing is pickled,
 so reading a checkpoint from anywhere cannot run code. See docs/checkpoints.md for the fields.
+
+    from rltrain.checkpoint import read_checkpoint, read_metadata, write_checkpoint
+
+``read_metadata`` needs nothing beyond the standard library; reading or writing tensors needs the
+``policy`` extra (numpy and safetensors): ``pip install 'rltrain[policy]'``.
 """
 
 from __future__ import annotations
@@ -10,6 +16,8 @@ import json
 import struct
 from dataclasses import dataclass
 from typing import Any
+
+from rltrain._errors import MissingExtra
 
 FORMAT = "rltrain.checkpoint"
 FORMAT_VERSION = 1
@@ -30,7 +38,7 @@ class CheckpointFile:
 
 def write_checkpoint(tensors: dict[str, Any], metadata: dict[str, Any]) -> bytes:
     """Serialise numpy arrays and JSON metadata into checkpoint bytes."""
-    from safetensors.numpy import save
+    save = _safetensors_numpy("writing a checkpoint").save
 
     document = {"format": FORMAT, "format_version": FORMAT_VERSION, **metadata}
     return save(tensors, metadata={"rltrain": json.dumps(document, allow_nan=False)})
@@ -59,8 +67,8 @@ def read_metadata(payload: bytes) -> dict[str, Any]:
 
 def read_checkpoint(payload: bytes) -> CheckpointFile:
     """Decode checkpoint bytes into tensors and metadata."""
+    load = _safetensors_numpy("reading a checkpoint's tensors").load
     from safetensors import SafetensorError
-    from safetensors.numpy import load
 
     metadata = read_metadata(payload)
     try:
@@ -68,3 +76,15 @@ def read_checkpoint(payload: bytes) -> CheckpointFile:
     except SafetensorError as exc:
         raise CheckpointFormatError(f"corrupt checkpoint: {exc}") from None
     return CheckpointFile(tensors=tensors, metadata=metadata)
+
+
+def _safetensors_numpy(feature: str) -> Any:
+    """``safetensors.numpy``, or a ``MissingExtra`` that names the extra to install."""
+    for module in ("numpy", "safetensors"):
+        try:
+            __import__(module)
+        except ModuleNotFoundError:
+            raise MissingExtra(feature, "policy", module) from None
+    import safetensors.numpy
+
+    return safetensors.numpy

@@ -1,4 +1,11 @@
-"""Acting from a checkpoint with numpy alone: the trained policy without torch or the service.
+"""Acting from a checkpoint with numpy alone (public): the trained policy without torch or the service.
+
+    from rltrain.policy import Policy
+    policy = Policy.from_file("model.safetensors")
+    action = policy.act(observation)
+
+Needs the ``policy`` extra (numpy and safetensors): ``pip install 'rltrain[policy]'``; without it,
+loading a policy raises ``rltrain.MissingExtra`` naming the extra.
 
 The checkpoint's ``policy`` spec says how to turn an observation into an action:
 
@@ -16,14 +23,18 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from rltrain._checkpoint import CheckpointFormatError, read_checkpoint
+from rltrain._errors import MissingExtra
+from rltrain.checkpoint import CheckpointFormatError, read_checkpoint
 
 
 class Policy:
     """A trained policy; ``act(obs)`` returns the greedy action for one observation."""
 
     def __init__(self, tensors: dict[str, Any], metadata: dict[str, Any]):
-        import numpy as np
+        try:
+            import numpy as np
+        except ModuleNotFoundError:
+            raise MissingExtra("a policy", "policy", "numpy") from None
 
         self._np = np
         self.metadata = metadata

@@ -1,0 +1,46 @@
+"""Where a claimed job trains: the executor seam between the claimer (``worker/runner.py``) and the
+attempt (``worker/attempt.py``).
+
+The claimer takes a job from the queue and hands its claim to an executor; the executor runs the
+attempt somewhere under the job's lease and returns its outcome once the attempt has recorded it. The
+database lease is the one recovery mechanism whatever the executor: an attempt that dies without a
+word is found by its expired lease and requeued.
+
+``LocalExecutor`` runs the attempt in the calling process: what every ``rltrain serve`` and
+``rltrain worker`` process does today.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Protocol
+
+from rltrain_service.db.engine import Database
+from rltrain_service.jobs.checkpoint_store import CheckpointStore
+from rltrain_service.jobs.queue import Claim
+from rltrain_service.settings import Settings
+from rltrain_service.worker.attempt import Outcome, run_attempt
+
+
+class Executor(Protocol):
+    def run(self, claim: Claim) -> Outcome:
+        """Run one attempt at the claimed job; return once its outcome is recorded (or its lease lost)."""
+        ...
+
+    def close(self) -> None:
+        """Release what the executor holds; called once, when its claimer stops."""
+        ...
+
+
+class LocalExecutor:
+    """Trains in this process, on the calling thread; ``shutdown`` makes a running attempt checkpoint and
+    hand its job back to the queue."""
+
+    def __init__(self, db: Database, store: CheckpointStore, settings: Settings, shutdown: threading.Event):
+        self.db, self.store, self.settings, self.shutdown = db, store, settings, shutdown
+
+    def run(self, claim: Claim) -> Outcome:
+        return run_attempt(self.db, self.store, self.settings, claim, self.shutdown)
+
+    def close(self) -> None:
+        pass
