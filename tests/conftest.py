@@ -40,6 +40,15 @@ def _postgres_schema_url() -> Iterator[str]:
         admin.dispose()
 
 
+@pytest.fixture(autouse=True)
+def isolated_data_dir(tmp_path_factory, monkeypatch):
+    """Every test gets its own RLTRAIN_DATA_DIR: no test reads or writes this user's real data dir (its
+    database or its API key file), whatever the machine."""
+    monkeypatch.setenv("RLTRAIN_DATA_DIR", str(tmp_path_factory.mktemp("data-dir")))
+    for variable in ("RLTRAIN_API_KEY", "RLTRAIN_API_URL", "RLTRAIN_DATABASE_URL"):
+        monkeypatch.delenv(variable, raising=False)
+
+
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
 def database_url(request, tmp_path) -> Iterator[str]:
     """A migrated, empty database: SQLite under tmp_path, or a fresh PostgreSQL schema."""

@@ -133,23 +133,42 @@ def test_first_start_creates_one_key_readable_by_the_owner_only(tmp_path, databa
     db.dispose()
 
 
-def test_keys_cli_creates_lists_and_revokes(tmp_path):
+def _keys_cli(data_dir, cwd=None):
     import os
     import subprocess
     import sys
 
-    from rltrain_service.db.engine import Database
-    from rltrain_service.settings import Settings
-
-    env = {**os.environ, "RLTRAIN_DATA_DIR": str(tmp_path)}
+    env = {**os.environ, "RLTRAIN_DATA_DIR": str(data_dir)}
     env.pop("RLTRAIN_DATABASE_URL", None)
 
     def rltrain(*args):
         return subprocess.run([sys.executable, "-m", "rltrain.cli", "keys", *args], env=env, capture_output=True,
-                              text=True, timeout=60)
+                              text=True, timeout=60, cwd=cwd)
+
+    return rltrain
+
+
+def test_keys_never_create_a_database_and_say_which_one_they_looked_for(tmp_path):
+    data_dir = tmp_path / "data"
+    rltrain = _keys_cli(data_dir, cwd=tmp_path)
+    for args in (("create", "--user", "erin"), ("list",)):
+        done = rltrain(*args)
+        assert done.returncode != 0
+        assert str(data_dir / "rltrain.db") in done.stderr and "rltrain serve" in done.stderr, done.stderr
+    assert not data_dir.exists() and not (tmp_path / "rltrain-data").exists()  # nothing created anywhere
+
+
+def test_keys_cli_creates_lists_and_revokes(tmp_path):
+    from rltrain_service.db.engine import Database
+    from rltrain_service.db.migrate import upgrade_to_head
+    from rltrain_service.settings import Settings
+
+    upgrade_to_head(Settings(data_dir=tmp_path).resolved_database_url())  # as `rltrain serve` does
+    rltrain = _keys_cli(tmp_path)
 
     created = rltrain("create", "--user", "erin", "--name", "laptop")
     assert created.returncode == 0, created.stderr
+    assert f"database: sqlite:///{tmp_path / 'rltrain.db'}" in created.stderr
     key_id, secret = created.stdout.split()[0], created.stdout.strip().splitlines()[-1]
     assert secret.startswith("rlt_")
     listed = rltrain("list")

@@ -197,7 +197,7 @@ def test_fifty_retrying_clients_through_a_restart_create_each_job_exactly_once(t
         with Client(server.url, api_key=OPERATOR_KEY) as client:
             stored, cursor = [], None
             while True:
-                page = client.list(limit=500, cursor=cursor)
+                page = client.list_jobs(limit=500, cursor=cursor)
                 stored += [j.id for j in page.data]
                 if not (cursor := page.next_cursor):
                     break

@@ -14,7 +14,7 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from rltrain import AsyncClient, Client, NotFound
+from rltrain import AsyncClient, BadRequest, Client, NotFound
 from rltrain_service.envs.gridworld import GridWorldEnv
 from tests.serving import AUTH, OPERATOR_KEY, start_server
 
@@ -144,8 +144,9 @@ def test_failing_job_ends_failed_and_the_worker_carries_on(client):
     assert [client.wait(g.id, timeout=60).status for g in goods] == ["succeeded"] * 3
 
 
-def run_cli(server, *args, timeout=120):
-    env = {**os.environ, "RLTRAIN_API_URL": server["url"], "RLTRAIN_API_KEY": OPERATOR_KEY, "COLUMNS": "200"}
+def run_cli(server, *args, timeout=120, env=None):
+    env = {**os.environ, "RLTRAIN_API_URL": server["url"], "RLTRAIN_API_KEY": OPERATOR_KEY, "COLUMNS": "200",
+           **(env or {})}
     return subprocess.run([sys.executable, "-m", "rltrain.cli", *args], env=env, capture_output=True, text=True,
                           timeout=timeout)
 
@@ -226,3 +227,58 @@ def test_serve_streams_a_local_workers_events_without_waiting_for_its_poll(tmp_p
             assert time.monotonic() - started < 10
     finally:
         running.stop()
+
+
+def test_sdk_events_after_the_end_of_a_finished_job_return_at_once(server, client):
+    job = client.wait(client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=5, seed=2).id, timeout=60)
+    last = client.stored_events(job.id)[-1].seq
+    started = time.monotonic()
+    assert list(client.events(job.id, after=last)) == []
+    assert time.monotonic() - started < 5
+
+    async def follow_async() -> list:
+        async with AsyncClient(server["url"], api_key=OPERATOR_KEY) as c:
+            return [e async for e in c.events(job.id, after=last)]
+
+    assert asyncio.run(follow_async()) == []
+    with pytest.raises(BadRequest) as info:  # a seq the job never reached: a 4400 close with its reason
+        list(client.events(job.id, after=last + 10))
+    assert f"seq {last}" in info.value.message
+
+
+def test_cli_version_pause_resume_cancel_list_and_logs(server, client):
+    version = run_cli(server, "--version")
+    assert version.returncode == 0 and version.stdout.strip() == "rltrain, version 0.1.0"
+
+    no_budget = run_cli(server, "submit", "dqn", "CartPole-v1")
+    assert no_budget.returncode == 2 and "--timesteps or --episodes" in no_budget.stderr
+    too_long = run_cli(server, "submit", "dqn", "CartPole-v1", "--timesteps", "999999999")
+    assert too_long.returncode == 2 and "--timesteps: at most" in too_long.stderr, too_long.stderr
+    assert "total_timesteps" not in too_long.stderr
+    bad_hp = run_cli(server, "submit", "dqn", "CartPole-v1", "--timesteps", "100", "--set", "gama=0.9")
+    assert bad_hp.returncode == 2 and "--set gama: unknown hyperparameter" in bad_hp.stderr, bad_hp.stderr
+
+    submitted = run_cli(server, "submit", "dqn", "CartPole-v1", "--timesteps", "1000000", "--seed", "1")
+    job_id = submitted.stdout.split("submitted ")[1].split()[0]
+    paused = run_cli(server, "pause", job_id)
+    assert paused.returncode == 0 and job_id in paused.stdout, paused.stderr
+    deadline = time.monotonic() + 60
+    while client.get(job_id).status != "paused":
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    resumed = run_cli(server, "resume", job_id)
+    assert resumed.returncode == 0 and f"{job_id}: queued" in resumed.stdout, resumed.stdout
+    cancelled = run_cli(server, "cancel", job_id)
+    assert cancelled.returncode == 0
+    assert client.wait(job_id, timeout=60).status == "cancelled"
+
+    narrow = {"COLUMNS": "60"}
+    listing = run_cli(server, "list", "--limit", "5", env=narrow)  # piped, 60 columns: ids whole
+    assert listing.returncode == 0 and f"{job_id}\tcancelled\tdqn\tCartPole-v1" in listing.stdout, listing.stdout
+    as_json = json.loads(run_cli(server, "list", "--limit", "5", "--json", env=narrow).stdout)
+    assert job_id in [j["id"] for j in as_json["data"]]
+
+    stored = [json.loads(line) for line in run_cli(server, "logs", job_id).stdout.splitlines()]
+    followed = [json.loads(line) for line in run_cli(server, "logs", job_id, "--follow").stdout.splitlines()]
+    assert stored == followed and stored[-1]["type"] == "status"
+    assert {e["type"] for e in stored} >= {"status", "log"} and all("seq" in e and "job_id" in e for e in stored)

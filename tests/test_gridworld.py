@@ -52,3 +52,26 @@ def test_observation_space_is_discrete_cells():
     env = GridWorldEnv(size=6)
     assert env.observation_space.n == 36
     assert isinstance(env.reset()[0], np.integer)
+
+
+def test_importing_the_envs_package_registers_gridworld_with_render_fps():
+    """A fresh interpreter: importing ``rltrain_service.envs`` is enough for gym.make("GridWorld-v0"), and
+    Gymnasium's module-prefixed id imports it by itself."""
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym, rltrain_service.envs; env = gym.make('GridWorld-v0'); "
+            "assert env.metadata['render_fps'] > 0, env.metadata; "
+            "print(env.unwrapped.__class__.__name__)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "GridWorldEnv", done.stderr
+    prefixed = "import gymnasium as gym; print(gym.make('rltrain_service.envs:GridWorld-v0').spec.id)"
+    done = subprocess.run([sys.executable, "-c", prefixed], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "GridWorld-v0", done.stderr
+
+
+def test_gridworld_renders_ansi_at_its_declared_fps():
+    env = gym.make("GridWorld-v0", render_mode="ansi")
+    env.reset(seed=0)
+    assert env.render() == "A . . .\n. . . .\n. . . .\n. . . G"
+    assert GridWorldEnv.metadata["render_fps"] == 4

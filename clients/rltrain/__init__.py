@@ -8,7 +8,9 @@
     policy = client.load_policy(job.id)
     action = policy.act(observation)
 
-Errors are typed (see ``rltrain._errors`` for the tree), all under ``RLTrainError``.
+Errors are typed (see ``rltrain._errors`` for the tree), all under ``RLTrainError``. The checkpoint
+file format (``rltrain.checkpoint``), the numpy policy (``rltrain.policy``) and where files live on
+this machine (``rltrain.paths``) are public modules.
 """
 
 from rltrain._async_client import AsyncClient
@@ -17,6 +19,7 @@ from rltrain._errors import (
     APIError,
     BadRequest,
     Conflict,
+    MissingExtra,
     NotFound,
     PayloadTooLarge,
     RateLimited,
@@ -27,25 +30,42 @@ from rltrain._errors import (
     Unauthorized,
     ValidationFailed,
 )
-from rltrain._models import Checkpoint, Event, Job, JobPage, Metric
+from rltrain._models import (
+    AgentInfo,
+    Checkpoint,
+    EnvInfo,
+    Event,
+    Health,
+    Job,
+    JobFields,
+    JobPage,
+    Metric,
+    PolicyTable,
+)
 from rltrain.checkpoint import CheckpointFormatError, read_checkpoint
 from rltrain.policy import Policy
 
 __all__ = [
     "APIError",
+    "AgentInfo",
     "AsyncClient",
     "BadRequest",
     "Checkpoint",
     "CheckpointFormatError",
     "Client",
     "Conflict",
+    "EnvInfo",
     "Event",
+    "Health",
     "Job",
+    "JobFields",
     "JobPage",
     "Metric",
+    "MissingExtra",
     "NotFound",
     "PayloadTooLarge",
     "Policy",
+    "PolicyTable",
     "RLTrainError",
     "RateLimited",
     "ServerError",

@@ -1,32 +1,43 @@
-"""The asynchronous client: the same methods as ``Client``, as coroutines; ``events()`` is an async iterator."""
+"""The asynchronous client: the same methods as ``Client``, as coroutines, driving the same request
+flows (``_core.py``); ``events()`` is an async iterator."""
 
 from __future__ import annotations
 
 import asyncio
 import time
-import uuid
 from collections.abc import AsyncIterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
+from typing_extensions import Unpack
 
-from rltrain._base import API_PREFIX, RETRY_STATUSES, BaseClient, metric_params
-from rltrain._errors import Timeout, TransportError
-from rltrain._models import Checkpoint, Event, Job, JobPage, Metric
+from rltrain import _core
+from rltrain._errors import TransportError
+from rltrain._models import AgentInfo, Checkpoint, EnvInfo, Event, Health, Job, JobFields, JobPage, Metric, PolicyTable
+from rltrain.policy import Policy
+
+T = TypeVar("T")
 
 
-class AsyncClient(BaseClient):
-    """Async twin of ``Client``. ``transport=httpx.ASGITransport(app)`` runs against an app in-process."""
+class AsyncClient:
+    """Async twin of ``Client`` (same arguments and defaults). ``transport=httpx.ASGITransport(app)`` runs
+    against an app in-process."""
 
     def __init__(self, base_url: str | None = None, *, api_key: str | None = None, timeout: float = 30.0,
                  http_client: httpx.AsyncClient | None = None, transport: httpx.AsyncBaseTransport | None = None,
                  max_retries: int = 5):
-        super().__init__(base_url, api_key, max_retries)
-        self._http = http_client or httpx.AsyncClient(base_url=self.base_url, timeout=timeout, transport=transport)
-        self._http.headers.update(self.headers)
+        self.settings = _core.client_settings(base_url, api_key, max_retries)
+        self._http = http_client or httpx.AsyncClient(base_url=self.settings.base_url, timeout=timeout,
+                                                      transport=transport)
+        self._http.headers.update(_core.default_headers(self.settings))
+
+    @property
+    def base_url(self) -> str:
+        return self.settings.base_url
 
     async def aclose(self) -> None:
+        """Close the HTTP connections."""
         await self._http.aclose()
 
     async def __aenter__(self) -> AsyncClient:
@@ -35,118 +46,113 @@ class AsyncClient(BaseClient):
     async def __aexit__(self, *exc: object) -> None:
         await self.aclose()
 
-    async def _request(self, method: str, path: str, *, retry: bool | None = None, raw: bool = False,
-                       **kwargs: Any) -> Any:
-        """One API call. GETs and submissions (which carry an Idempotency-Key) are retried on transient
-        failures: connection errors, 429 (after its Retry-After) and 502/503/504."""
-        url = path if path.startswith("/healthz") else f"{API_PREFIX}{path}"
-        retry = method == "GET" if retry is None else retry
-        for attempt in range(self.max_retries + 1 if retry else 1):
-            last = attempt >= self.max_retries or not retry
+    async def _drive(self, flow: _core.Flow[T]) -> T:
+        """Run a flow: send its exchanges, sleep its sleeps, return its value."""
+        reply: Any = None
+        error: BaseException | None = None
+        while True:
             try:
-                response = await self._http.request(method, url, **kwargs)
-            except httpx.TransportError as exc:
-                if last:
-                    raise TransportError(f"{method} {url}: {exc}") from exc
-                await asyncio.sleep(self.backoff(attempt, None))
+                step = flow.throw(error) if error is not None else flow.send(reply)
+            except StopIteration as stop:
+                return stop.value
+            reply, error = None, None
+            if isinstance(step, _core.Sleep):
+                await asyncio.sleep(step.seconds)
                 continue
-            if last or response.status_code not in RETRY_STATUSES:
-                return response if raw and response.is_success else self.parse(response)
-            await asyncio.sleep(self.backoff(attempt, response.headers.get("retry-after")))
-        raise AssertionError("unreachable")
+            try:
+                reply = await self._http.request(step.method, step.path, params=step.params, json=step.json,
+                                                 headers=step.headers)
+            except httpx.TransportError as exc:
+                error = exc
 
-    async def health(self) -> dict[str, Any]:
-        return await self._request("GET", "/healthz")
+    async def health(self) -> Health:
+        """The server's ``/healthz``."""
+        return await self._drive(_core.health(self.settings))
 
-    async def submit(self, *, idempotency_key: str | None = None, **fields: Any) -> Job:
-        """Submit a job; retried safely under one Idempotency-Key (generated unless given)."""
-        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
-        body = self.submit_body(fields)
-        return Job.model_validate(await self._request("POST", "/jobs", json=body, headers=headers, retry=True))
+    async def submit(self, *, idempotency_key: str | None = None, **fields: Unpack[JobFields]) -> Job:
+        """Submit a job (every field of JobCreate as a keyword argument); retried safely under one
+        Idempotency-Key (generated unless given)."""
+        return await self._drive(_core.submit(self.settings, dict(fields), idempotency_key))
 
     async def get(self, job_id: str) -> Job:
-        return Job.model_validate(await self._request("GET", f"/jobs/{job_id}"))
+        """One job."""
+        return await self._drive(_core.get(self.settings, job_id))
 
-    async def list(self, *, status: str | None = None, agent: str | None = None, env: str | None = None,
-                   limit: int = 50, cursor: str | None = None) -> JobPage:
-        params = {k: v for k, v in {"status": status, "agent": agent, "env": env, "limit": limit,
-                                     "cursor": cursor}.items() if v is not None}
-        return JobPage.model_validate(await self._request("GET", "/jobs", params=params))
+    async def list_jobs(self, *, status: str | None = None, agent: str | None = None, env: str | None = None,
+                        limit: int = 50, cursor: str | None = None) -> JobPage:
+        """One page of jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next."""
+        return await self._drive(_core.list_jobs(self.settings, status, agent, env, limit, cursor))
 
     async def cancel(self, job_id: str) -> Job:
-        return Job.model_validate(await self._request("POST", f"/jobs/{job_id}/cancel"))
+        """Cancel a job: a queued or paused one at once, a running one within about a second."""
+        return await self._drive(_core.action(self.settings, job_id, "cancel"))
 
     async def pause(self, job_id: str) -> Job:
-        return Job.model_validate(await self._request("POST", f"/jobs/{job_id}/pause"))
+        """Pause a job (it checkpoints and stops); ``resume()`` continues it from there."""
+        return await self._drive(_core.action(self.settings, job_id, "pause"))
 
     async def resume(self, job_id: str) -> Job:
-        return Job.model_validate(await self._request("POST", f"/jobs/{job_id}/resume"))
+        """Queue a paused job again; it continues from its checkpoint."""
+        return await self._drive(_core.action(self.settings, job_id, "resume"))
 
     async def wait(self, job_id: str, timeout: float = 600.0, poll_interval: float = 1.0) -> Job:
-        deadline = time.monotonic() + timeout
-        while True:
-            job = await self.get(job_id)
-            if job.is_finished:
-                return job
-            if time.monotonic() >= deadline:
-                raise Timeout(f"job {job_id} still {job.status} after {timeout} s")
-            await asyncio.sleep(min(poll_interval, max(deadline - time.monotonic(), 0.01)))
+        """Poll until the job finishes; raise ``Timeout`` after ``timeout`` seconds."""
+        return await self._drive(_core.wait(self.settings, job_id, timeout, poll_interval, time.monotonic))
 
-    async def metrics(self, job_id: str, *, kind: str | None = None, after: int = 0) -> list[Metric]:
-        out: list[Metric] = []
-        while True:
-            page = await self._request("GET", f"/jobs/{job_id}/metrics", params=metric_params(kind, after, 5000))
-            out.extend(Metric.model_validate(m) for m in page["data"])
-            if page["next_after"] is None:
-                return out
-            after = page["next_after"]
+    async def metrics(self, job_id: str, *, kind: str | None = None, after: int = 0,
+                      include_superseded: bool = False) -> list[Metric]:
+        """Every metric after ``after`` (all pages); superseded ones only if ``include_superseded``."""
+        return await self._drive(_core.metrics(self.settings, job_id, kind, after, include_superseded))
+
+    async def stored_events(self, job_id: str, *, after: int = 0, include_superseded: bool = False) -> list[Event]:
+        """Every event stored so far after ``after``, without waiting for more (``events()`` follows live)."""
+        return await self._drive(_core.stored_events(self.settings, job_id, after, include_superseded))
 
     async def checkpoints(self, job_id: str) -> list[Checkpoint]:
-        body = await self._request("GET", f"/jobs/{job_id}/checkpoints")
-        return [Checkpoint.model_validate(c) for c in body["data"]]
+        """The job's stored checkpoints."""
+        return await self._drive(_core.checkpoints(self.settings, job_id))
 
     async def download_checkpoint(self, job_id: str, checkpoint: str = "best",
                                   path: str | Path | None = None) -> bytes:
-        response = await self._request("GET", f"/jobs/{job_id}/checkpoints/{checkpoint}/download", raw=True)
-        payload = self.verified_payload(response)
+        """The checkpoint's bytes, checked against their sha256, also written to ``path`` if given."""
+        payload = await self._drive(_core.download_checkpoint(self.settings, job_id, checkpoint))
         if path is not None:
             Path(path).write_bytes(payload)
         return payload
 
-    async def load_policy(self, job_id: str, checkpoint: str = "best"):
-        from rltrain.policy import Policy
-
+    async def load_policy(self, job_id: str, checkpoint: str = "best") -> Policy:
+        """The trained policy, to act with locally (needs ``rltrain[policy]``)."""
         return Policy.from_bytes(await self.download_checkpoint(job_id, checkpoint))
 
     async def predict(self, job_id: str, observations: list[Any], checkpoint: str = "best") -> list[Any]:
-        body = {"observations": observations, "checkpoint": checkpoint}
-        return (await self._request("POST", f"/jobs/{job_id}/predict", json=body))["actions"]
+        """Greedy actions the server's copy of a checkpoint takes for a batch of observations."""
+        return await self._drive(_core.predict(self.settings, job_id, observations, checkpoint))
 
-    async def policy_table(self, job_id: str) -> dict[str, Any]:
-        return await self._request("GET", f"/jobs/{job_id}/policy")
+    async def policy_table(self, job_id: str, checkpoint: str = "best") -> PolicyTable:
+        """A tabular agent's Q-table and greedy actions."""
+        return await self._drive(_core.policy_table(self.settings, job_id, checkpoint))
 
-    async def agents(self) -> list[dict[str, Any]]:
-        return await self._request("GET", "/agents")
+    async def agents(self) -> list[AgentInfo]:
+        """The agent catalogue."""
+        return await self._drive(_core.agents(self.settings))
 
-    async def envs(self) -> list[dict[str, Any]]:
-        return await self._request("GET", "/envs")
+    async def envs(self) -> list[EnvInfo]:
+        """The environment catalogue."""
+        return await self._drive(_core.envs(self.settings))
 
-    async def events(self, job_id: str, after: int = 0, *, reconnect: bool = True,
-                     max_reconnects: int = 20) -> AsyncIterator[Event]:
-        """Async iterator over the job's events; reconnects from the last ``seq`` after a drop."""
+    async def events(self, job_id: str, after: int = 0, *, reconnect: bool = True, max_reconnects: int = 20,
+                     include_superseded: bool = False) -> AsyncIterator[Event]:
+        """Async iterator over the job's events; ends after the terminal status event; reconnects from the
+        last ``seq`` after a drop."""
         from websockets.asyncio.client import connect
-        from websockets.exceptions import (
-            ConnectionClosed,
-            ConnectionClosedOK,
-            InvalidHandshake,
-            InvalidStatus,
-        )
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 
+        headers = _core.default_headers(self.settings)
         failures = 0
         while True:
+            url = _core.events_url(self.settings, job_id, after, include_superseded)
             try:
-                async with connect(self.events_url(job_id, after), additional_headers=self.headers,
-                                   open_timeout=10) as ws:
+                async with connect(url, additional_headers=headers, open_timeout=10) as ws:
                     failures = 0
                     async for message in ws:
                         event = Event.model_validate_json(message)
@@ -154,20 +160,17 @@ class AsyncClient(BaseClient):
                         yield event
                         if event.is_terminal:
                             return
-                    return
-            except ConnectionClosedOK as exc:
-                error = self.not_found_on_close(job_id, exc.rcvd.code if exc.rcvd else None)
-                if error:
-                    raise error from None
-                return
+                    return  # closed normally: the job had nothing more to send
             except InvalidStatus as exc:
-                raise self.handshake_error(exc.response.status_code, exc.response.body) from None
+                raise _core.handshake_error(exc.response.status_code, exc.response.body) from None
             except (ConnectionClosed, InvalidHandshake, OSError) as exc:
                 if isinstance(exc, ConnectionClosed) and exc.rcvd is not None:
-                    error = self.not_found_on_close(job_id, exc.rcvd.code)
-                    if error:
-                        raise error from None
+                    refusal = _core.error_for_close(self.settings, job_id, exc.rcvd.code, exc.rcvd.reason)
+                    if refusal is not None:
+                        raise refusal from None
+                    if exc.rcvd.code == 1000:
+                        return
                 failures += 1
                 if not reconnect or failures > max_reconnects:
                     raise TransportError(f"event stream of {job_id}: {exc}") from exc
-                await asyncio.sleep(min(0.2 * 2**failures, 5.0))
+                await asyncio.sleep(_core.reconnect_delay(failures))

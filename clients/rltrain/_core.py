@@ -25,6 +25,7 @@ from rltrain._models import (
     AgentInfo,
     Checkpoint,
     EnvInfo,
+    Event,
     Health,
     Job,
     JobFields,
@@ -201,6 +202,20 @@ def metrics(s: Settings, job_id: str, kind: str | None, after: int, include_supe
             params["include_superseded"] = "true"
         page = yield from _json(s, "GET", f"/jobs/{job_id}/metrics", dict, params=params)
         out.extend(Metric.model_validate(m) for m in page["data"])
+        if page["next_after"] is None:
+            return out
+        after = page["next_after"]
+
+
+def stored_events(s: Settings, job_id: str, after: int, include_superseded: bool) -> Flow[list[Event]]:
+    """Every event stored so far after ``after`` (all pages)."""
+    out: list[Event] = []
+    while True:
+        params: dict[str, Any] = {"after": after, "limit": METRICS_PAGE}
+        if include_superseded:
+            params["include_superseded"] = "true"
+        page = yield from _json(s, "GET", f"/jobs/{job_id}/events", dict, params=params)
+        out.extend(Event.model_validate(e) for e in page["data"])
         if page["next_after"] is None:
             return out
         after = page["next_after"]

@@ -1,4 +1,9 @@
-"""The server side of the ``rltrain`` command: ``serve`` and ``worker`` (the SDK's CLI calls these)."""
+"""The server's commands: ``serve``, ``worker`` and ``keys``.
+
+They are the console script ``rltrain-service``, and, through the ``rltrain.commands`` entry point, the
+SDK's ``rltrain`` command offers them too when this package is installed (the SDK never imports the
+service by name: the service depends on the SDK, not the reverse).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,14 @@ import ipaddress
 import logging
 import signal
 import threading
+from collections.abc import Iterator
+from typing import Any
 
+import click
+from sqlalchemy import inspect
+from sqlalchemy.engine import make_url
+
+from rltrain_service import __version__
 from rltrain_service.db.migrate import upgrade_to_head
 from rltrain_service.settings import Settings
 
@@ -17,6 +29,11 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return host == "localhost"
+
+
+def shown_url(url: str) -> str:
+    """A database URL fit for a log line: the password masked."""
+    return make_url(url).render_as_string(hide_password=True)
 
 
 def serve(host: str | None = None, port: int | None = None, workers: int | None = None,
@@ -30,12 +47,13 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     from rltrain_service.worker.processes import WorkerPool
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    overrides: dict = {k: v for k, v in {"host": host, "port": port, "workers": workers}.items() if v is not None}
+    overrides: dict[str, Any] = {k: v for k, v in {"host": host, "port": port, "workers": workers}.items()
+                                 if v is not None}
     if no_auth:
         overrides["auth"] = False
     settings = Settings(**overrides)
     if not settings.auth and not is_loopback(settings.host):
-        raise SystemExit(f"rltrain: refusing to serve {settings.host} without auth; --no-auth is for loopback only")
+        raise click.ClickException(f"refusing to serve {settings.host} without auth; --no-auth is for loopback only")
     upgrade_to_head(settings.resolved_database_url())
     db = Database(settings.resolved_database_url())
     try:
@@ -50,7 +68,7 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
         pool.start()
     print(f"rltrain: API on http://{settings.host}:{settings.port} (docs at /docs), "
           f"{settings.workers} worker(s), auth {'on' if settings.auth else 'OFF'}, "
-          f"database {settings.resolved_database_url()}", flush=True)
+          f"database {shown_url(settings.resolved_database_url())}", flush=True)
     app = create_app(settings, on_job_queued=pool.job_queued, commits=pool.commits.receiver)
     # Events are small JSON messages: compressing each one for each socket cost the API more CPU than the
     # WebSocket handling itself (docs/benchmarks.md), for a few bytes saved on a local network.
@@ -68,14 +86,14 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
         pool.stop()  # each worker checkpoints its job and hands it back to the queue
 
 
-def _uvicorn_server(config):
+def _uvicorn_server(config: Any) -> Any:
     """uvicorn's server without its own signal handling: uvicorn re-raises SIGTERM after shutting down,
     which would kill `serve` before it could stop its workers and exit 0."""
     import uvicorn
 
     class Server(uvicorn.Server):
         @contextlib.contextmanager
-        def capture_signals(self):
+        def capture_signals(self) -> Iterator[None]:
             yield
 
     return Server(config)
@@ -93,31 +111,134 @@ def worker(concurrency: int = 1) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     pool.start()
-    print(f"rltrain: {concurrency} worker(s) on {settings.resolved_database_url()}", flush=True)
+    print(f"rltrain: {concurrency} worker(s) on {shown_url(settings.resolved_database_url())}", flush=True)
     while not stop.wait(0.5):
         pass
     pool.stop()
 
 
-def keys(action: str, user: str | None = None, name: str | None = None, key_id: str | None = None) -> None:
-    """``rltrain keys create / list / revoke`` against the configured database."""
-    from rltrain_service.auth import create_key, list_keys, revoke_key
+class NoDatabase(click.ClickException):
+    """``keys`` found no rltrain database where the settings point."""
+
+
+def existing_database(settings: Settings) -> Any:
+    """The configured database, if it exists and has rltrain's schema; ``keys`` never creates one."""
     from rltrain_service.db.engine import Database
 
-    settings = Settings()
-    upgrade_to_head(settings.resolved_database_url())
-    db = Database(settings.resolved_database_url())
+    url = settings.resolved_database_url()
+    where = f"{shown_url(url)} (from RLTRAIN_DATABASE_URL)" if settings.database_url else (
+        f"{shown_url(url)} (under the data dir {settings.data_dir}; set RLTRAIN_DATA_DIR or RLTRAIN_DATABASE_URL "
+        f"to use another)")
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite" and not (parsed.database and _exists(parsed.database)):
+        raise NoDatabase(f"no rltrain database at {where}; `rltrain serve` creates it on its first start")
+    db = Database(url)
     try:
+        tables = set(inspect(db.engine).get_table_names())
+    except Exception as exc:
+        db.dispose()
+        raise NoDatabase(f"cannot open the database {where}: {exc}") from None
+    if "api_keys" not in tables:
+        db.dispose()
+        raise NoDatabase(f"{where} is not an rltrain database (no api_keys table); run `rltrain serve` on it first")
+    return db, where
+
+
+def _exists(path: str) -> bool:
+    import os
+
+    return os.path.isfile(path)
+
+
+def keys(action: str, user: str | None = None, name: str | None = None, key_id: str | None = None) -> None:
+    """``keys create / list / revoke`` against the configured database (which must exist)."""
+    from rltrain_service.auth import create_key, list_keys, revoke_key
+
+    db, where = existing_database(Settings())
+    try:
+        click.echo(f"database: {where}", err=True)
         if action == "create":
             row, secret = create_key(db, user or "default", name)
-            print(f"{row.id} for user '{row.user}' (shown once, store it safely):\n{secret}")
+            click.echo(f"{row.id} for user '{row.user}' (shown once, store it safely):\n{secret}")
         elif action == "list":
             for row in list_keys(db):
                 state = f"revoked {row.revoked_at:%Y-%m-%d %H:%M}" if row.revoked_at else "active"
                 used = f"last used {row.last_used_at:%Y-%m-%d %H:%M}" if row.last_used_at else "never used"
-                print(f"{row.id}\t{row.user}\t{row.prefix}...\t{state}\t{used}\t{row.name or ''}")
+                click.echo(f"{row.id}\t{row.user}\t{row.prefix}...\t{state}\t{used}\t{row.name or ''}")
         else:
             row = revoke_key(db, key_id or "")
-            print(f"{row.id} revoked")
+            click.echo(f"{row.id} revoked")
     finally:
         db.dispose()
+
+
+# --- the click commands ----------------------------------------------------------------------------
+
+@click.command("serve")
+@click.option("--host", default=None, help="Interface to bind (default 127.0.0.1).")
+@click.option("--port", type=int, default=None, help="Port (default 8000).")
+@click.option("--workers", type=click.IntRange(0, 256), default=None, help="Worker processes to start (default 2).")
+@click.option("--no-auth", is_flag=True, help="No API keys (only when binding a loopback address).")
+def serve_command(host: str | None, port: int | None, workers: int | None, no_auth: bool) -> None:
+    """Run migrations, start the API and N worker processes on this machine."""
+    serve(host=host, port=port, workers=workers, no_auth=no_auth)
+
+
+@click.command("worker")
+@click.option("--concurrency", type=click.IntRange(1, 256), default=1, help="Worker processes to run.")
+def worker_command(concurrency: int) -> None:
+    """Run workers only (more capacity, or other machines when the database is PostgreSQL)."""
+    worker(concurrency)
+
+
+@click.group("keys")
+def keys_group() -> None:
+    """Manage API keys in the server's database (which must exist: `serve` creates it)."""
+
+
+def _run_keys(action: str, **kwargs: Any) -> None:
+    from rltrain_service.errors import NotFound
+
+    try:
+        keys(action, **kwargs)
+    except (NotFound, ValueError) as exc:  # an unknown key id, a bad user name: the user's to fix
+        raise click.ClickException(str(exc)) from None
+
+
+@keys_group.command("create")
+@click.option("--user", default="default", help="The user the key acts as; jobs belong to users.")
+@click.option("--name", default=None, help="A label for the key.")
+def keys_create(user: str, name: str | None) -> None:
+    """Create a key and print it (once)."""
+    _run_keys("create", user=user, name=name)
+
+
+@keys_group.command("list")
+def keys_list() -> None:
+    """List keys (ids, users, prefixes; never the secrets)."""
+    _run_keys("list")
+
+
+@keys_group.command("revoke")
+@click.argument("key_id")
+def keys_revoke(key_id: str) -> None:
+    """Revoke a key by id; it stops working at once."""
+    _run_keys("revoke", key_id=key_id)
+
+
+#: What the ``rltrain.commands`` entry point gives the SDK's ``rltrain`` command.
+COMMANDS = [serve_command, worker_command, keys_group]
+
+
+@click.group()
+@click.version_option(__version__, prog_name="rltrain-service")
+def main() -> None:
+    """rltrain-service: the rltrain server (API, workers, API keys)."""
+
+
+for _command in COMMANDS:
+    main.add_command(_command)
+
+
+if __name__ == "__main__":
+    main()

@@ -61,10 +61,27 @@ class MetricPublic(BaseModel):
     episode: int
     values: dict[str, float]
     time: datetime
+    superseded: bool = Field(False, description="Written by a lost attempt past the checkpoint the job resumed "
+                                                "from (only present with include_superseded).")
 
 
 class MetricsPublic(BaseModel):
     data: list[MetricPublic]
+    next_after: int | None
+
+
+class EventPublic(BaseModel):
+    """One entry of a job's event log, as the events WebSocket sends it."""
+
+    seq: int
+    type: Literal["status", "metric", "checkpoint", "log"]
+    job_id: str
+    time: datetime
+    data: dict[str, Any]
+
+
+class EventsPublic(BaseModel):
+    data: list[EventPublic]
     next_after: int | None
 
 

@@ -7,13 +7,19 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from rltrain.paths import KEY_FILE_NAME, default_data_dir
+
 
 class Settings(BaseSettings):
     """Every interval and limit of the service. Nothing here is read at import time."""
 
     model_config = SettingsConfigDict(env_prefix="RLTRAIN_", extra="ignore")
 
-    data_dir: Path = Field(Path("./rltrain-data"), description="Where the SQLite database lives.")
+    data_dir: Path = Field(
+        default_factory=default_data_dir,
+        description="Where the SQLite database and the first API key live; default the per-user data dir "
+                    "(~/.local/share/rltrain on Linux), whatever the current directory.",
+    )
     database_url: str | None = Field(
         None,
         description="SQLAlchemy URL; default sqlite:///<data_dir>/rltrain.db; postgresql+psycopg://... to scale out.",
@@ -56,12 +62,12 @@ class Settings(BaseSettings):
     @property
     def key_file(self) -> Path:
         """Where `serve` keeps the key it created on first start (mode 0600); CLI and SDK look here."""
-        return self.data_dir / "api_key"
+        return self.data_dir / KEY_FILE_NAME
 
     def resolved_database_url(self) -> str:
         if self.database_url:
             return self.database_url
-        return f"sqlite:///{(self.data_dir / 'rltrain.db').resolve()}"
+        return f"sqlite:///{(self.data_dir.expanduser() / 'rltrain.db').resolve()}"
 
 
 def load_plugins(settings: Settings) -> None:

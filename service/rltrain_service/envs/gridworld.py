@@ -21,7 +21,7 @@ _MOVES = ((-1, 0), (0, 1), (1, 0), (0, -1))
 class GridWorldEnv(gym.Env[np.int64, np.int64]):
     """The seed's GridWorld: start top-left, goal bottom-right, +10 at the goal, -0.1 per step."""
 
-    metadata = {"render_modes": ["ansi"]}
+    metadata = {"render_modes": ["ansi"], "render_fps": 4}
 
     def __init__(self, size: int = 4, max_steps: int = 100, render_mode: str | None = None):
         if size < 2:

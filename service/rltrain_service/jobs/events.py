@@ -47,7 +47,7 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
 
 
 def metric_public(event: Event) -> dict[str, Any]:
-    return {
+    metric = {
         "seq": event.seq,
         "kind": event.kind,
         "timestep": event.timestep,
@@ -55,6 +55,9 @@ def metric_public(event: Event) -> dict[str, Any]:
         "values": event.data["values"],
         "time": event.time,
     }
+    if event.superseded:
+        metric["superseded"] = True
+    return metric
 
 
 def event_public(event: Event) -> dict[str, Any]:
@@ -63,9 +66,13 @@ def event_public(event: Event) -> dict[str, Any]:
     return {"seq": event.seq, "type": event.type, "job_id": event.job_id, "time": event.time, "data": data}
 
 
-def events_after(session: Session, job_id: str, after: int, limit: int,
-                 type_: str | None = None, kind: str | None = None) -> list[Event]:
+def events_after(session: Session, job_id: str, after: int, limit: int, type_: str | None = None,
+                 kind: str | None = None, include_superseded: bool = False) -> list[Event]:
+    """The job's events after ``after``, in seq order; superseded metrics (what a lost attempt wrote past
+    the checkpoint the job resumed from) only when asked for."""
     query = select(Event).where(Event.job_id == job_id, Event.seq > after)
+    if not include_superseded:
+        query = query.where(Event.superseded.is_(False))
     if type_ is not None:
         query = query.where(Event.type == type_)
     if kind is not None:

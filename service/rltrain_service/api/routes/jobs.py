@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response
 
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.db.models import Event
 from rltrain_service.jobs import store
-from rltrain_service.jobs.events import events_after, metric_public
+from rltrain_service.jobs.events import event_public, events_after, metric_public
 from rltrain_service.jobs.resolve import resolve_job
 from rltrain_service.jobs.views import job_public
-from rltrain_service.schemas import JobPublic, JobsPublic, MetricsPublic
+from rltrain_service.schemas import EventsPublic, JobPublic, JobsPublic, MetricsPublic
 from rltrain_service.spec import JobCreate
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+SUPERSEDED_HELP = ("Also the metrics a lost attempt wrote past the checkpoint the job resumed from "
+                   "(left out by default, so a resumed job's history reads as one run).")
 
 StatusFilter = Literal["queued", "running", "paused", "succeeded", "failed", "cancelled"]
 
@@ -25,7 +28,7 @@ def create_job(
     spec: JobCreate, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep, request: Request,
     response: Response,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
-) -> dict:
+) -> dict[str, Any]:
     """Validate and queue a training job. With an ``Idempotency-Key`` header, a retried request returns
     the job the first one created instead of creating another."""
     if idempotency_key is not None:
@@ -55,7 +58,7 @@ def list_jobs(
     env: Annotated[str | None, Query(max_length=64)] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: Annotated[str | None, Query(max_length=200)] = None,
-) -> dict:
+) -> dict[str, Any]:
     """Jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
     jobs, next_cursor = store.list_jobs(db, owner=principal.user, status=status, agent=agent, env=env, limit=limit,
                                         cursor=cursor)
@@ -63,24 +66,24 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobPublic)
-def get_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+def get_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
     return job_public(store.get_job(db, job_id, principal.user))
 
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic)
-def cancel_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+def cancel_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
     """Cancel a job: a queued or paused one at once, a running one within about a second. A finished one: 409."""
     return job_public(store.request_cancel(db, job_id, principal.user))
 
 
 @router.post("/{job_id}/pause", status_code=202, response_model=JobPublic)
-def pause_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
+def pause_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
     """Pause a job: a queued one at once; a running one checkpoints and stops within about a second."""
     return job_public(store.request_pause(db, job_id, principal.user))
 
 
 @router.post("/{job_id}/resume", status_code=202, response_model=JobPublic)
-def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep, request: Request) -> dict:
+def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep, request: Request) -> dict[str, Any]:
     """Put a paused job back in the queue; it continues from its checkpoint."""
     job = store.resume(db, job_id, principal.user)
     request.app.state.on_job_queued()
@@ -95,11 +98,32 @@ def get_metrics(
     after: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=5000)] = 1000,
     kind: Literal["episode", "train", "eval"] | None = None,
-) -> dict:
+    include_superseded: Annotated[bool, Query(description=SUPERSEDED_HELP)] = False,
+) -> dict[str, Any]:
     """Metrics with ``seq`` greater than ``after``; continue from ``next_after`` until it is null."""
     store.get_job(db, job_id, principal.user)
     with db.read() as session:
-        events: list[Event] = events_after(session, job_id, after, limit + 1, type_="metric", kind=kind)
+        events: list[Event] = events_after(session, job_id, after, limit + 1, type_="metric", kind=kind,
+                                           include_superseded=include_superseded)
     page = events[:limit]
     next_after = page[-1].seq if len(events) > limit else None
     return {"data": [metric_public(e) for e in page], "next_after": next_after}
+
+
+@router.get("/{job_id}/events", response_model=EventsPublic)
+def get_events(
+    job_id: str,
+    db: DatabaseDep,
+    principal: PrincipalDep,
+    after: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Annotated[int, Query(ge=1, le=5000)] = 1000,
+    include_superseded: Annotated[bool, Query(description=SUPERSEDED_HELP)] = False,
+) -> dict[str, Any]:
+    """The stored events (status, metric, checkpoint, log) with ``seq`` greater than ``after``, as the
+    events WebSocket sends them, without following; continue from ``next_after`` until it is null."""
+    store.get_job(db, job_id, principal.user)
+    with db.read() as session:
+        events = events_after(session, job_id, after, limit + 1, include_superseded=include_superseded)
+    page = events[:limit]
+    next_after = page[-1].seq if len(events) > limit else None
+    return {"data": [event_public(e) for e in page], "next_after": next_after}
