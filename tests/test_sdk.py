@@ -117,7 +117,8 @@ def test_both_clients_offer_the_same_documented_methods_and_none_shadows_a_built
         assert not hasattr(builtins, name), f"{name} shadows a builtin"
         assert method.__doc__, f"{name} has no docstring"
     for name in set(sync) - {"close"}:
-        assert inspect.signature(sync[name]).parameters.keys() == inspect.signature(asynchronous[name]).parameters.keys()
+        parameters = inspect.signature(sync[name]).parameters.keys()
+        assert parameters == inspect.signature(asynchronous[name]).parameters.keys(), name
 
 
 def test_load_policy_without_the_policy_extra_names_the_extra(monkeypatch):
