@@ -1,15 +1,21 @@
-"""Schemathesis over the OpenAPI schema, a bounded number of examples per operation: no 5xx, and every
-documented response matches its schema. Runs against the real app on a fresh SQLite database."""
+"""Schemathesis over the OpenAPI document, with all of its checks: a bounded number of examples per
+operation, then a stateful run that follows the document's links (submit a job, then read, pause,
+resume, cancel it and its metrics, events and checkpoints). Runs against the real app on a fresh SQLite
+database, with a real key."""
 
 from __future__ import annotations
+
+import atexit
+import shutil
+import tempfile
+from pathlib import Path
 
 import pytest
 import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck
 from hypothesis import settings as hypothesis_settings
-from schemathesis.checks import not_a_server_error
-from schemathesis.specs.openapi.checks import response_schema_conformance
+from schemathesis.config import SchemathesisConfig
 
 from rltrain_service.api.app import create_app
 from rltrain_service.auth import create_key
@@ -19,30 +25,45 @@ from rltrain_service.settings import Settings
 
 EXAMPLES = 15
 
-# The schema comes from the app itself (no server, no database needed to build it).
-schema = schemathesis.openapi.from_dict(create_app(Settings(database_url="sqlite://")).openapi())
+# Every check schemathesis has. One expectation is widened, for one reason JSON Schema cannot state: a
+# job's agent must handle its env's spaces and its hyperparameters are the agent's own (both checked by
+# the server, 422 naming the field), so a body valid by the document alone may still be refused.
+CONFIG = SchemathesisConfig.from_dict({"checks": {"positive_data_acceptance": {
+    "expected-statuses": ["2xx", "401", "404", "409", "422", "429"]}}})
+
+
+# The app is built at import, so that schemathesis can read its document over ASGI when it collects the
+# tests; its database (a fresh SQLite file) is only opened by the fixture, which runs the lifespan.
+DATA_DIR = Path(tempfile.mkdtemp(prefix="rltrain-fuzz-"))
+atexit.register(shutil.rmtree, DATA_DIR, ignore_errors=True)
+DATABASE_URL = f"sqlite:///{DATA_DIR / 'fuzz.db'}"
+APP = create_app(Settings(data_dir=DATA_DIR, database_url=DATABASE_URL, max_submissions_per_minute=100_000,
+                          max_active_jobs_per_user=100_000))
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP, config=CONFIG)
 
 
 @pytest.fixture(scope="module")
-def client(tmp_path_factory):
-    """The real app on a fresh SQLite file, with a real key, lifespan running."""
-    tmp = tmp_path_factory.mktemp("fuzz")
-    url = f"sqlite:///{tmp / 'fuzz.db'}"
-    upgrade_to_head(url)
-    db = Database(url)
+def auth():
+    """A real key on the migrated database, the app's lifespan running."""
+    upgrade_to_head(DATABASE_URL)
+    db = Database(DATABASE_URL)
     key = create_key(db, "fuzzer")[1]
     db.dispose()
-    app = create_app(Settings(data_dir=tmp, database_url=url, max_submissions_per_minute=100_000,
-                              max_active_jobs_per_user=100_000))
-    with TestClient(app, headers={"Authorization": f"Bearer {key}"}) as test_client:
-        yield test_client
+    with TestClient(APP):  # runs the lifespan: the database and the event feed
+        yield {"Authorization": f"Bearer {key}"}
 
 
 @schema.parametrize()
 @hypothesis_settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
                      derandomize=True)
-def test_no_server_errors_and_responses_match_the_schema(case, client):
-    kwargs = case.as_transport_kwargs(base_url="http://testserver")
-    allowed = ("method", "url", "headers", "params", "json", "content")
-    response = client.request(**{k: v for k, v in kwargs.items() if k in allowed})
-    case.validate_response(response, checks=[not_a_server_error, response_schema_conformance])
+def test_every_operation_passes_every_check(case, auth):
+    case.call_and_validate(headers=auth)
+
+
+def test_stateful_links_pass_every_check(auth):
+    class Workflow(schema.as_state_machine()):  # type: ignore[misc]
+        def get_call_kwargs(self, case):
+            return {"headers": auth}
+
+    Workflow.run(settings=hypothesis_settings(max_examples=25, stateful_step_count=6, deadline=None,
+                                              suppress_health_check=list(HealthCheck), derandomize=True))

@@ -15,6 +15,18 @@ class ErrorInfo(BaseModel):
     message: str
 
 
+class ErrorDetail(BaseModel):
+    code: str = Field(..., description="Machine-readable: validation_failed, not_found, conflict, ...")
+    message: str = Field(..., description="What went wrong, naming the offending field.")
+    detail: Any = Field(None, description="For 422: a list of {loc, msg, type}, one per problem.")
+
+
+class ErrorBody(BaseModel):
+    """Every error the API answers: ``{"error": {"code", "message", "detail"}}``."""
+
+    error: ErrorDetail
+
+
 class Progress(BaseModel):
     timesteps: int
     episodes: int

@@ -13,6 +13,7 @@ from rltrain_service import __version__
 from rltrain_service.api.deps import get_principal
 from rltrain_service.api.errors import BodySizeLimit, install_error_handlers
 from rltrain_service.api.event_feed import EventFeed
+from rltrain_service.api.openapi import COMMON, install_offline_docs, install_openapi, operation_id
 from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, jobs
 from rltrain_service.commit_signal import watch_commits
@@ -51,8 +52,10 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
             await app.state.event_feed.close()
             app.state.db.dispose()
 
-    app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan,
-                  description="Submit reinforcement-learning training jobs, follow them live, fetch the policy.")
+    app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
+                  generate_unique_id_function=operation_id,
+                  description="Submit reinforcement-learning training jobs, follow them live, fetch the policy. "
+                              "Live events: `WS /api/v1/jobs/{id}/events?after=SEQ` (docs/architecture.md).")
     app.state.settings = settings
     app.state.on_job_queued = on_job_queued or (lambda: None)
     app.state.submission_limiter = SubmissionLimiter(settings.max_submissions_per_minute)
@@ -60,7 +63,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
 
     # Every HTTP route needs a key (when auth is on). FastAPI's router dependencies do not reach
     # WebSocket routes, so the events socket checks the key itself, before it sends anything.
-    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(get_principal)])
+    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(get_principal)], responses=COMMON)
     for module in (jobs, checkpoints, catalog):
         api.include_router(module.router)
     app.include_router(api)
@@ -70,5 +73,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     def healthz() -> dict:
         return {"status": "ok"}
 
+    install_openapi(app, settings)
+    install_offline_docs(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     return app

@@ -5,8 +5,9 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from rltrain_service.auth import Principal, authenticate, bearer_token
+from rltrain_service.auth import Principal, authenticate
 from rltrain_service.db.engine import Database
 from rltrain_service.settings import Settings
 
@@ -19,13 +20,20 @@ def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_principal(request: Request) -> Principal:
+# The bearer scheme in the OpenAPI document (Swagger's Authorize button); the check itself is ours, so a
+# missing or malformed header gets our 401, not FastAPI's 403.
+bearer = HTTPBearer(auto_error=False, scheme_name="apiKey", bearerFormat="rlt_...",
+                    description="An API key: `rltrain keys create`, or the one `rltrain serve` saved on first start.")
+
+
+def get_principal(request: Request,
+                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
     """The caller, from ``Authorization: Bearer <key>``; 401 when auth is on and the key is missing or bad."""
     cached = getattr(request.state, "principal", None)
     if cached is not None:
         return cached
     principal = authenticate(request.app.state.db, request.app.state.settings,
-                             bearer_token(request.headers.get("authorization")))
+                             credentials.credentials if credentials is not None else None)
     request.state.principal = principal
     return principal
 

@@ -12,6 +12,7 @@ from gymnasium import spaces
 from rltrain.checkpoint import CheckpointFormatError
 from rltrain.policy import Policy
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
+from rltrain_service.api.openapi import WITH_BODY, errors
 from rltrain_service.db.engine import Database
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.envs.gridworld import ACTION_NAMES
@@ -37,7 +38,7 @@ def load_policy(db: Database, job_id: str, ref: str, owner: str) -> tuple[str, P
         raise Conflict(f"checkpoint '{checkpoint.id}' cannot be read: {exc}") from None
 
 
-@router.get("/checkpoints", response_model=CheckpointsPublic)
+@router.get("/checkpoints", response_model=CheckpointsPublic, responses=errors(404))
 def list_checkpoints(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict:
     return {"data": [checkpoint_public(c) for c in store.list_checkpoints(db, job_id, principal.user)]}
 
@@ -45,7 +46,8 @@ def list_checkpoints(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> d
 @router.get(
     "/checkpoints/{checkpoint_id}/download",
     response_class=Response,
-    responses={200: {"content": {"application/octet-stream": {}}, "description": "The checkpoint file."}},
+    responses={200: {"content": {"application/octet-stream": {}}, "description": "The checkpoint file."},
+               **errors(404, 409)},
 )
 def download_checkpoint(job_id: str, checkpoint_id: str, db: DatabaseDep, principal: PrincipalDep) -> Response:
     """The checkpoint file (safetensors with JSON metadata); ``checkpoint_id`` may be ``best`` or ``latest``."""
@@ -78,7 +80,7 @@ def _check_observation(space: spaces.Space, obs: Any, index: int) -> Any:
     return array
 
 
-@router.post("/predict", response_model=PredictResponse)
+@router.post("/predict", response_model=PredictResponse, responses={**WITH_BODY, **errors(404, 409)})
 def predict(job_id: str, body: PredictRequest, db: DatabaseDep, settings: SettingsDep,
             principal: PrincipalDep) -> dict:
     """Greedy actions of a checkpoint's policy for a batch of observations."""
@@ -91,7 +93,7 @@ def predict(job_id: str, body: PredictRequest, db: DatabaseDep, settings: Settin
     return {"actions": policy.act_batch(observations), "checkpoint_id": checkpoint_id}
 
 
-@router.get("/policy", response_model=PolicyTable)
+@router.get("/policy", response_model=PolicyTable, responses=errors(404, 409))
 def tabular_policy(job_id: str, db: DatabaseDep, principal: PrincipalDep,
                    checkpoint: Annotated[str, Query(max_length=40)] = "best") -> dict:
     """A tabular agent's Q-table and greedy action per state; GridWorld also as a grid of action names."""

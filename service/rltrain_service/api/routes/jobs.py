@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Header, Query, Request, Response
 
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
+from rltrain_service.api.openapi import WITH_BODY, errors
 from rltrain_service.db.models import Event
 from rltrain_service.jobs import store
 from rltrain_service.jobs.events import event_public, events_after, metric_public
@@ -23,7 +24,7 @@ SUPERSEDED_HELP = ("Also the metrics a lost attempt wrote past the checkpoint th
 StatusFilter = Literal["queued", "running", "paused", "succeeded", "failed", "cancelled"]
 
 
-@router.post("", status_code=201, response_model=JobPublic)
+@router.post("", status_code=201, response_model=JobPublic, responses={**WITH_BODY, **errors(409, 429)})
 def create_job(
     spec: JobCreate, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep, request: Request,
     response: Response,
@@ -65,24 +66,24 @@ def list_jobs(
     return {"data": [job_public(j) for j in jobs], "next_cursor": next_cursor}
 
 
-@router.get("/{job_id}", response_model=JobPublic)
+@router.get("/{job_id}", response_model=JobPublic, responses=errors(404))
 def get_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
     return job_public(store.get_job(db, job_id, principal.user))
 
 
-@router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic)
+@router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic, responses=errors(404, 409))
 def cancel_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
     """Cancel a job: a queued or paused one at once, a running one within about a second. A finished one: 409."""
     return job_public(store.request_cancel(db, job_id, principal.user))
 
 
-@router.post("/{job_id}/pause", status_code=202, response_model=JobPublic)
+@router.post("/{job_id}/pause", status_code=202, response_model=JobPublic, responses=errors(404, 409))
 def pause_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
     """Pause a job: a queued one at once; a running one checkpoints and stops within about a second."""
     return job_public(store.request_pause(db, job_id, principal.user))
 
 
-@router.post("/{job_id}/resume", status_code=202, response_model=JobPublic)
+@router.post("/{job_id}/resume", status_code=202, response_model=JobPublic, responses=errors(404, 409))
 def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep, request: Request) -> dict[str, Any]:
     """Put a paused job back in the queue; it continues from its checkpoint."""
     job = store.resume(db, job_id, principal.user)
@@ -90,7 +91,7 @@ def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep, request: R
     return job_public(job)
 
 
-@router.get("/{job_id}/metrics", response_model=MetricsPublic)
+@router.get("/{job_id}/metrics", response_model=MetricsPublic, responses=errors(404))
 def get_metrics(
     job_id: str,
     db: DatabaseDep,
@@ -110,7 +111,7 @@ def get_metrics(
     return {"data": [metric_public(e) for e in page], "next_after": next_after}
 
 
-@router.get("/{job_id}/events", response_model=EventsPublic)
+@router.get("/{job_id}/events", response_model=EventsPublic, responses=errors(404))
 def get_events(
     job_id: str,
     db: DatabaseDep,
