@@ -16,7 +16,7 @@ from websockets.sync.client import connect
 
 from rltrain import AsyncClient, BadRequest, Client, NotFound
 from rltrain_service.envs.gridworld import GridWorldEnv
-from tests.serving import AUTH, OPERATOR_KEY, start_server
+from tests.serving import AUTH, OPERATOR_KEY, REPO, start_server
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -282,3 +282,19 @@ def test_cli_version_pause_resume_cancel_list_and_logs(server, client):
     followed = [json.loads(line) for line in run_cli(server, "logs", job_id, "--follow").stdout.splitlines()]
     assert stored == followed and stored[-1]["type"] == "status"
     assert {e["type"] for e in stored} >= {"status", "log"} and all("seq" in e and "job_id" in e for e in stored)
+
+
+def test_the_readmes_pause_resume_cancel_lines_work_when_followed_literally(server):
+    """The README's steering block, run as written (only the port and the key differ): every call
+    answers 202 with the job, none 409."""
+    readme = (REPO / "README.md").read_text()
+    block = readme.split("Steering a job:")[1].split("```bash\n")[1].split("```")[0]
+    assert "/pause" in block and "/resume" in block and "/cancel" in block
+    script = block.replace("localhost:8000", f"127.0.0.1:{server['port']}")
+    env = {**os.environ, "A": f"Authorization: Bearer {OPERATOR_KEY}"}
+    done = subprocess.run(["bash", "-euo", "pipefail", "-c", script], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    answers = [json.loads(line) for line in done.stdout.splitlines()]
+    assert len(answers) == 3 and all("error" not in a for a in answers), answers
+    assert answers[-1]["status"] in ("running", "cancelled")  # a running job's cancel lands within a second

@@ -69,3 +69,11 @@ def test_a_non_json_body_is_415_naming_the_content_type(api):
     body = response.json()["error"]
     assert body["code"] == "unsupported_media_type" and "application/json" in body["message"]
     assert "text/plain" in body["message"]
+
+
+def test_an_unknown_query_parameter_is_422_naming_it_and_what_the_operation_takes(api):
+    response = api.get(f"{API}/jobs", params={"statuz": "queued"})
+    assert response.status_code == 422
+    body = response.json()["error"]
+    assert body["detail"][0]["loc"] == ["query", "statuz"] and "status" in body["message"]
+    assert api.get(f"{API}/jobs", params={"status": "queued", "limit": 5}).status_code == 200

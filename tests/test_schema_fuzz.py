@@ -16,6 +16,7 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck
 from hypothesis import settings as hypothesis_settings
 from schemathesis.config import SchemathesisConfig
+from sqlalchemy import text
 
 from rltrain_service.api.app import create_app
 from rltrain_service.auth import create_key
@@ -62,8 +63,16 @@ def test_every_operation_passes_every_check(case, auth):
 
 def test_stateful_links_pass_every_check(auth):
     class Workflow(schema.as_state_machine()):  # type: ignore[misc]
+        def setup(self):
+            # Every run starts from an empty queue, so a replayed run meets the state it was drawn in.
+            db = Database(DATABASE_URL)
+            with db.write() as session:
+                for table in ("events", "checkpoint_blobs", "checkpoints", "jobs"):
+                    session.execute(text(f"DELETE FROM {table}"))
+            db.dispose()
+
         def get_call_kwargs(self, case):
             return {"headers": auth}
 
-    Workflow.run(settings=hypothesis_settings(max_examples=25, stateful_step_count=6, deadline=None,
+    Workflow.run(settings=hypothesis_settings(max_examples=25, stateful_step_count=6, deadline=None, database=None,
                                               suppress_health_check=list(HealthCheck), derandomize=True))

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import multiprocessing as mp
-import select as select_module
+import socket
 import threading
 import time
 
@@ -13,9 +13,9 @@ import pytest
 from sqlalchemy import select
 
 from rltrain_service.api.event_feed import EncodedEvent, EventFeed
-from rltrain_service.commit_signal import CommitNotifier, CommitSignal, LineReader, encode, watch_commits
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event, Job
+from rltrain_service.event_signal import LocalSender, PostgresListener, encode_line, listener_for, parse_line
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.store import get_job
 from rltrain_service.worker.runner import Worker
@@ -168,48 +168,73 @@ def test_a_database_reports_the_last_seqs_of_each_committed_write_with_events_an
         db.dispose()
 
 
-def test_commit_lines_survive_being_split_across_reads_and_bad_lines_are_skipped():
-    writes = encode({f"job_{i:016x}": 10**9 + i for i in range(400)})
-    assert len(writes) > 1 and all(len(w) <= select_module.PIPE_BUF and w.endswith(b"\n") for w in writes)
-    data = b"".join(writes)
-    reader = LineReader()
-    pairs = []
-    for start in range(0, len(data), 7):  # reads that end anywhere, mid-line included
-        pairs += reader.feed(data[start:start + 7])
-    assert pairs == [(f"job_{i:016x}", 10**9 + i) for i in range(400)]
-    assert reader.feed(b"garbage\njob_a 3\n") == [("job_a", 3)]
+def test_signal_lines_round_trip_and_garbage_is_skipped():
+    assert parse_line(encode_line("job_0123", 10**12)) == ("job_0123", 10**12)
+    assert [parse_line(x) for x in ("garbage", " 5", "job_a x", "")] == [None] * 4
 
 
-def _commit_in_another_process(sender, job_id, seq) -> None:
-    notify = CommitNotifier(sender)
-    notify({job_id: seq})
+def _commit_in_another_process(url, job_id) -> None:
+    """A separate writer (a worker of another `serve`, or on another machine): its own Database only."""
+    db = Database(url)
+    try:
+        with db.write() as session:
+            append_events(session, job_id, [NewEvent("log", {"level": "info", "message": "from afar"})])
+    finally:
+        db.dispose()
 
 
-def test_a_commit_in_a_worker_process_wakes_the_feed_before_its_next_poll(db):
+def test_a_commit_in_another_process_wakes_the_feed_before_its_next_poll(db):
+    """On SQLite through the socket beside the database file, on PostgreSQL through NOTIFY: the writer
+    shares nothing with the API but the database."""
     job = add_job(db)
     seen = get_job(db, job.id).last_seq
     feed = EventFeed(db, interval=60.0)  # polling alone would take a minute
     reads = []
     read = feed._read_last_seqs
     feed._read_last_seqs = lambda ids: reads.append(1) or read(ids)
-    signal = CommitSignal(mp.get_context("spawn"))
 
     async def scenario():
-        stop = watch_commits(signal.receiver, feed.advance)
+        listener = listener_for(db.url, feed.advance)
+        await listener.start()
+        if isinstance(listener, PostgresListener):
+            await asyncio.wait_for(listener.listening.wait(), 10)
         waiter = asyncio.create_task(feed.wait_past(job.id, seen, asyncio.Event()))
         await asyncio.sleep(0.2)  # the poller has read once and waits for its next tick
         assert not waiter.done() and len(reads) == 1
-        with db.write() as session:
-            last = append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "hello"})])
-        worker = mp.get_context("spawn").Process(target=_commit_in_another_process,
-                                                 args=(signal.sender, job.id, last))
-        worker.start()
+        writer = mp.get_context("spawn").Process(target=_commit_in_another_process, args=(db.url, job.id))
+        writer.start()
         await asyncio.wait_for(waiter, timeout=30)
-        worker.join(10)
-        assert len(reads) == 1  # the line itself woke the socket: no read of the database
+        writer.join(10)
+        assert len(reads) == 1  # the signal itself woke the socket: no read of the database
         feed.advance("job_nobody_follows", 5)  # ignored
         assert "job_nobody_follows" not in feed._latest
-        stop()
+        await listener.stop()
+        await feed.close()
+
+    asyncio.run(scenario())
+
+
+def test_a_forged_or_stale_hint_does_not_make_a_socket_spin(db):
+    """A hint past the job's real end (a forged datagram, say) wakes the socket once; it reads nothing,
+    forgets the hint, and waits for real news."""
+    job = add_job(db)
+    seen = get_job(db, job.id).last_seq
+    feed = EventFeed(db, interval=60.0)
+
+    async def scenario():
+        feed.join(job.id)
+        feed.advance(job.id, seen + 1000)
+        hint = feed.hint(job.id)
+        await asyncio.wait_for(feed.wait_past(job.id, seen, asyncio.Event()), 5)  # woken by the hint
+        feed.found_nothing_after(job.id, seen, hint)  # the socket's page was empty
+        waiter = asyncio.create_task(feed.wait_past(job.id, seen, asyncio.Event()))
+        await asyncio.sleep(0.2)
+        assert not waiter.done()  # waits, instead of waking again and again
+        feed.advance(job.id, seen + 1)
+        await asyncio.wait_for(waiter, 5)
+        feed.found_nothing_after(job.id, seen, hint)  # an old read's hint: the new one stays
+        assert feed.hint(job.id) == seen + 1
+        feed.leave(job.id)
         await feed.close()
 
     asyncio.run(scenario())
@@ -237,15 +262,46 @@ def test_a_commit_signalled_while_a_socket_reads_its_page_is_not_lost(db):
     asyncio.run(scenario())
 
 
-def test_a_worker_never_blocks_on_a_full_commit_pipe():
-    signal = CommitSignal(mp.get_context("spawn"))
-    notify = CommitNotifier(signal.sender)
+def test_a_writer_never_blocks_on_the_local_signal(tmp_path):
+    folder = tmp_path / "rltrain.db.events"
+    sender = LocalSender(folder)
     started = time.monotonic()
-    for i in range(100_000):  # far more bytes than a pipe holds, and nobody reads them
-        notify({"job_0123456789abcdef": i})
+    for i in range(1000):  # no API has ever listened: nothing to send to, silently
+        sender({"job_0123456789abcdef": i})
+    folder.mkdir()
+    listening = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listening.bind(str(folder / "1-abc"))
+    for i in range(100_000):  # a listener that never reads: the buffer fills, sends fail, none blocks
+        sender({"job_0123456789abcdef": i})
     assert time.monotonic() - started < 10
-    signal.receiver.close()
-    notify({"job_0123456789abcdef": 0})  # nobody will ever read: still no error
+    listening.close()  # gone without unlinking, as a killed API: its socket is cleared at the next send
+    sender({"job_0123456789abcdef": 0})
+    assert list(folder.iterdir()) == []
+    sender.close()
+
+
+def test_two_apis_on_one_sqlite_database_are_both_woken(tmp_path):
+    """The local socket is SQLite's signal (PostgreSQL's NOTIFY reaches every listener by design)."""
+    from rltrain_service.db.migrate import upgrade_to_head
+
+    url = f"sqlite:///{tmp_path / 'rltrain.db'}"
+    upgrade_to_head(url)
+    db = Database(url)
+    woken: list[list[tuple[str, int]]] = [[], []]
+
+    async def scenario():
+        listeners = [listener_for(db.url, lambda j, s, i=i: woken[i].append((j, s))) for i in range(2)]
+        for listener in listeners:
+            await listener.start()
+        job = add_job(db)
+        await asyncio.sleep(0.2)
+        for listener in listeners:
+            await listener.stop()
+        return job.id
+
+    job_id = asyncio.run(scenario())
+    db.dispose()
+    assert woken == [[(job_id, 1)], [(job_id, 1)]]
 
 
 def test_the_apis_own_write_wakes_the_jobs_sockets_before_the_next_poll(settings, db):

@@ -69,7 +69,7 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     print(f"rltrain: API on http://{settings.host}:{settings.port} (docs at /docs), "
           f"{settings.workers} worker(s), auth {'on' if settings.auth else 'OFF'}, "
           f"database {shown_url(settings.resolved_database_url())}", flush=True)
-    app = create_app(settings, on_job_queued=pool.job_queued, commits=pool.commits.receiver)
+    app = create_app(settings, on_job_queued=pool.job_queued)
     # Events are small JSON messages: compressing each one for each socket cost the API more CPU than the
     # WebSocket handling itself (docs/benchmarks.md), for a few bytes saved on a local network.
     server = _uvicorn_server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",

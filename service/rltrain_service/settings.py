@@ -34,7 +34,9 @@ class Settings(BaseSettings):
     max_attempts: int = Field(3, ge=1, description="Claims a job gets before it fails with worker_lost.")
     metrics_flush_interval: float = Field(0.5, gt=0, description="Seconds between batched metric writes.")
     events_poll_interval: float = Field(
-        0.02, gt=0, description="Seconds between the API's checks for new events of the jobs being followed."
+        1.0, gt=0,
+        description="Seconds between the API's fallback checks for new events of the jobs being followed "
+                    "(writers signal each commit at once: event_signal.py).",
     )
     ws_compression: bool = Field(
         False, description="Offer permessage-deflate on event WebSockets (costs the API CPU per message per socket).",

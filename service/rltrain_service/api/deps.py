@@ -5,10 +5,13 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi.dependencies.models import Dependant
+from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from rltrain_service.auth import Principal, authenticate
 from rltrain_service.db.engine import Database
+from rltrain_service.errors import ValidationFailed
 from rltrain_service.settings import Settings
 
 
@@ -36,6 +39,26 @@ def get_principal(request: Request,
                              credentials.credentials if credentials is not None else None)
     request.state.principal = principal
     return principal
+
+
+def _query_names(dependant: Dependant) -> set[str]:
+    names = {param.alias for param in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _query_names(sub)
+    return names
+
+
+def reject_unknown_query_parameters(request: Request) -> None:
+    """A query parameter the operation does not take is a 422 naming it (a typo such as ``?statuz=``
+    would otherwise be ignored in silence, and the answer look right)."""
+    route = request.scope.get("route")
+    if not isinstance(route, APIRoute):
+        return
+    known = _query_names(route.dependant)
+    unknown = [name for name in request.query_params if name not in known]
+    if unknown:
+        accepted = ", ".join(sorted(known)) or "none"
+        raise ValidationFailed.at(["query", unknown[0]], f"unknown query parameter (this operation takes: {accepted})")
 
 
 DatabaseDep = Annotated[Database, Depends(get_db)]

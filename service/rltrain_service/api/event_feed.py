@@ -1,16 +1,18 @@
-"""One database poller for every WebSocket subscriber: it wakes a socket when its job has new events,
-and sockets of one job at the same position share one read of the new events.
+"""Wakes each WebSocket subscriber when its job has new events; sockets of one job at the same position
+share one read of them.
 
-Workers are other processes (other machines, with PostgreSQL), so the API learns of new events from
-the database. Rather than every socket polling the event table, one task reads ``jobs.last_seq`` for
-the jobs someone is following, every ``interval`` seconds, in one query; a local worker also says when
-it has written a job's events (``commit_signal.py``, ``advance``), which wakes that job's sockets with
-no read at all. A socket whose job moved past what it has sent asks ``page`` for its new events.
-Sockets that follow a job live sit at the same ``seq``, so they get one shared read, each event already
-encoded as JSON text. Events are
-append-only, so a page cached for ``after`` is always a correct prefix of what follows ``after``; a
-socket that needs more finds the job still ahead and asks again from its new position. An empty page
-is the one answer that is not kept: it would be a prefix of everything, and lead nowhere.
+Writers are other processes (other machines, with PostgreSQL), so the API learns of new events from the
+backend's signal (``event_signal.py``: NOTIFY on PostgreSQL, a local socket on SQLite), which calls
+``advance`` with the job's new last seq: that job's sockets wake with no read of their own. One poller
+reads ``jobs.last_seq`` of the followed jobs every ``interval`` seconds, in one query, as the fallback
+for a lost signal. A signalled seq is a hint: a socket that wakes and finds nothing new (a stale or
+forged hint) says so with ``found_nothing_after``, and waits for the next real change.
+
+A socket whose job moved past what it has sent asks ``page`` for its new events. Sockets that follow a
+job live sit at the same ``seq``, so they get one shared read, each event already encoded as JSON text.
+Events are append-only, so a page cached for ``after`` is always a correct prefix of what follows
+``after``; a socket that needs more finds the job still ahead and asks again from its new position. An
+empty page is the one answer that is not kept: it would be a prefix of everything, and lead nowhere.
 """
 
 from __future__ import annotations
@@ -51,8 +53,8 @@ class EventFeed:
         # and its wait is not lost.
         self._latest: dict[str, int] = {}
         self._waiters: dict[str, set[asyncio.Event]] = {}
-        self._poller: asyncio.Task | None = None
-        self._pages: dict[str, OrderedDict[int, asyncio.Future]] = {}
+        self._poller: asyncio.Task[None] | None = None
+        self._pages: dict[str, OrderedDict[int, asyncio.Future[list[EncodedEvent]]]] = {}
         self._followers: dict[str, int] = {}  # open sockets per job; its cached pages go with the last
 
     def join(self, job_id: str) -> None:
@@ -115,9 +117,21 @@ class EventFeed:
             self._latest.pop(job_id, None)
 
     def advance(self, job_id: str, last_seq: int) -> None:
-        """A local worker has committed the job's events up to ``last_seq``: wake its sockets now."""
+        """A writer has committed the job's events up to ``last_seq``: wake its sockets now."""
         if job_id in self._followers or job_id in self._waiters:
             self._moved(job_id, last_seq)
+
+    def hint(self, job_id: str) -> int | None:
+        """The job's last seq as last signalled or polled (None: nothing known yet)."""
+        return self._latest.get(job_id)
+
+    def found_nothing_after(self, job_id: str, seq: int, hint_before_read: int | None) -> None:
+        """A socket at ``seq`` read nothing newer although the hint it read under said there was: that
+        hint was wrong (stale or forged); forget it, so the socket waits for the next signal or poll
+        instead of waking again at once. A hint that changed during the read is kept: it is news."""
+        latest = self._latest.get(job_id)
+        if latest is not None and latest > seq and latest == hint_before_read:
+            self._latest[job_id] = seq
 
     def _moved(self, job_id: str, seq: int) -> None:
         if seq > self._latest.get(job_id, -1):

@@ -15,6 +15,8 @@ from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
+from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
+
 _READ_OPTION = "rltrain_read_only"
 SQLITE_BUSY_TIMEOUT_MS = 60_000
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
@@ -22,14 +24,19 @@ APPENDED_EVENTS = "rltrain.appended_events"
 
 
 class Database:
-    """Holds the engine; ``write()`` and ``read()`` give sessions inside one transaction."""
+    """Holds the engine; ``write()`` and ``read()`` give sessions inside one transaction.
+
+    Every write transaction that appended events tells the API (``event_signal.py``): on PostgreSQL it
+    NOTIFYs before it commits; on SQLite ``on_commit`` (by default the local socket's sender) is called
+    after the commit with ``{job id: last seq}``.
+    """
 
     def __init__(self, url: str, on_commit: Callable[[Mapping[str, int]], None] | None = None):
         self.url = url
-        # called after each committed write transaction that appended events, with {job id: last seq}
-        self.on_commit = on_commit
         parsed = make_url(url)
         self.is_sqlite = parsed.get_backend_name() == "sqlite"
+        self.notifies = parsed.get_backend_name() == "postgresql"
+        self.on_commit = on_commit if on_commit is not None else commit_signal_for(url)
         if self.is_sqlite:
             if parsed.database and parsed.database != ":memory:":
                 from pathlib import Path
@@ -48,7 +55,10 @@ class Database:
         """A session in a write transaction, committed on success and rolled back on error."""
         with self._write.begin() as session:
             yield session
-        appended = session.info.get(APPENDED_EVENTS)
+            appended = session.info.get(APPENDED_EVENTS)
+            if appended and self.notifies:  # delivered by PostgreSQL when (and only if) this commits
+                for job_id, seq in appended.items():
+                    session.execute(NOTIFY, {"line": encode_line(job_id, seq)})
         if appended and self.on_commit is not None:
             self.on_commit(appended)
 
@@ -66,6 +76,9 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+        close = getattr(self.on_commit, "close", None)
+        if close is not None:
+            close()
 
 
 def _configure_sqlite(engine: Engine) -> None:

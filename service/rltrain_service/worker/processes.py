@@ -13,20 +13,17 @@ import os
 import signal
 import threading
 import time
-from multiprocessing.connection import Connection
 from typing import Any
 
-from rltrain_service.commit_signal import CommitNotifier, CommitSignal
 from rltrain_service.settings import Settings, load_plugins
 
 log = logging.getLogger("rltrain.workers")
 
 
-def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = None,
-                        commits: Connection | None = None) -> None:
+def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = None) -> None:
     """Entry point of one worker process. ``wakeup`` (a multiprocessing Event) is set when a job is
-    queued, so an idle worker claims it at once instead of at its next poll; ``commits`` (the sending
-    end of a ``CommitSignal``) tells the API after each commit, so it sends new events at once."""
+    queued, so an idle worker claims it at once instead of at its next poll. (Its commits tell the API
+    by the database's own signal, event_signal.py.)"""
     # Size the native thread pools (OpenMP, OpenBLAS, MKL) before numpy and torch load them: pools as
     # wide as the machine, in every worker at once, spin against each other and slow training.
     threads = str(settings_data.get("torch_threads", 1))
@@ -62,8 +59,7 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     # under Worker.run_one than under run_training until this (docs/benchmarks.md).
     gc.collect()
     gc.freeze()
-    on_commit = CommitNotifier(commits) if commits is not None else None
-    Worker(settings, shutdown, wakeup=wakeup, on_commit=on_commit).run()
+    Worker(settings, shutdown, wakeup=wakeup).run()
 
 
 class WorkerPool:
@@ -78,12 +74,11 @@ class WorkerPool:
         self._supervisor: threading.Thread | None = None
         self._started = 0
         self.wakeup = self._ctx.Event()  # set by the API when a job is queued
-        self.commits = CommitSignal(self._ctx)  # workers -> API: events were written
 
     def _spawn(self) -> mp.process.BaseProcess:
         self._started += 1
         name = f"worker-{self._started}"
-        args = (self.settings.model_dump(mode="json"), name, self.wakeup, self.commits.sender)
+        args = (self.settings.model_dump(mode="json"), name, self.wakeup)
         process = self._ctx.Process(target=worker_process_main, args=args, name=name)
         process.start()
         return process

@@ -10,7 +10,6 @@ import logging
 import os
 import socket
 import threading
-from collections.abc import Callable, Mapping
 from typing import Any
 
 from rltrain_service.db.engine import Database
@@ -26,12 +25,10 @@ class Worker:
     """Runs jobs one after another until ``shutdown`` is set."""
 
     def __init__(self, settings: Settings, shutdown: threading.Event | None = None, name: str | None = None,
-                 wakeup: Any = None, on_commit: Callable[[Mapping[str, int]], None] | None = None):
+                 wakeup: Any = None):
         self.settings = settings
         self.wakeup = wakeup  # an Event-like object set when a job is queued, or None: poll only
-        # on_commit: called after each write that appended events (``serve`` passes a CommitNotifier, so
-        # the API sends them at once)
-        self.db = Database(settings.resolved_database_url(), on_commit=on_commit)
+        self.db = Database(settings.resolved_database_url())
         self.shutdown = shutdown or threading.Event()
         self.worker_id = name or f"{socket.gethostname()}:{os.getpid()}"
         self.executor: Executor = LocalExecutor(self.db, checkpoint_store(self.db), settings, self.shutdown)

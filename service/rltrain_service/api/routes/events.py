@@ -132,6 +132,7 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
 
     try:
         while not closed.is_set():
+            hint = feed.hint(job_id)
             events = await page(last)
             for event in events:
                 await websocket.send_text(event.text)
@@ -139,6 +140,8 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
                 if event.terminal:
                     await websocket.close(code=1000)
                     return
+            if not events:
+                feed.found_nothing_after(job_id, last, hint)
             if len(events) < PAGE:
                 await feed.wait_past(job_id, last, closed)
     except (WebSocketDisconnect, RuntimeError):
