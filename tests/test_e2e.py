@@ -296,5 +296,7 @@ def test_the_readmes_pause_resume_cancel_lines_work_when_followed_literally(serv
                           timeout=60)
     assert done.returncode == 0, done.stderr
     answers = [json.loads(line) for line in done.stdout.splitlines()]
-    assert len(answers) == 3 and all("error" not in a for a in answers), answers
+    # each a JobPublic of the one job (an error would be {"error": {...}} with no id)
+    assert len(answers) == 3 and len({a.get("id") for a in answers} - {None}) == 1, answers
+    assert all(a["error"] is None for a in answers), answers
     assert answers[-1]["status"] in ("running", "cancelled")  # a running job's cancel lands within a second

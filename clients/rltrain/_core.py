@@ -277,7 +277,7 @@ def error_for_close(s: Settings, job_id: str, code: int | None, reason: str) -> 
     return None
 
 
-def handshake_error(status_code: int, body: bytes | None) -> RLTrainError:
+def handshake_error(status_code: int, body: bytes | bytearray | None) -> RLTrainError:
     try:
         parsed: Any = json.loads(body or b"")
     except ValueError:

@@ -12,6 +12,7 @@ with the class's HTTP status, in one exception handler.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 
@@ -69,7 +70,7 @@ class ValidationFailed(ServiceError):
         return cls(f"{where}: {message}", detail=[{"loc": loc, "msg": message}])
 
 
-def describe_pydantic_errors(errors: list[dict[str, Any]], prefix: list[str | int]) -> ValidationFailed:
+def describe_pydantic_errors(errors: Sequence[Mapping[str, Any]], prefix: list[str | int]) -> ValidationFailed:
     """Turn pydantic's error list into one ValidationFailed whose message names every bad field."""
     detail = []
     parts = []

@@ -18,7 +18,7 @@ from typing import Any, ClassVar, Protocol
 import gymnasium as gym
 import numpy as np
 
-from rltrain_service.agents.common import Hyperparameters
+from rltrain_service.agents.common import Hyperparameters as HyperparameterModel
 from rltrain_service.spec import JobSpec
 
 
@@ -76,14 +76,14 @@ class Agent(ABC):
     name: ClassVar[str]
     description: ClassVar[str]
     paper: ClassVar[str]
-    Hyperparameters: ClassVar[type[Hyperparameters]]
+    Hyperparameters: ClassVar[type[HyperparameterModel]]
     #: Tuned defaults per environment id, applied under the user's own values.
     env_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
     observation_spaces: ClassVar[tuple[str, ...]]
     action_spaces: ClassVar[tuple[str, ...]]
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
-                 hyperparameters: Hyperparameters, seed: int):
+                 hyperparameters: HyperparameterModel, seed: int):
         self.observation_space = observation_space
         self.action_space = action_space
         self.hp = hyperparameters
@@ -101,12 +101,12 @@ class Agent(ABC):
         return None
 
     @classmethod
-    def check_hyperparameters(cls, hp: Hyperparameters, observation_space: gym.Space) -> None:
+    def check_hyperparameters(cls, hp: HyperparameterModel, observation_space: gym.Space) -> None:
         """Raise ``ValueError`` naming a field when values conflict with the environment. Default: none."""
         return None
 
     @classmethod
-    def estimate_resources(cls, hp: Hyperparameters, observation_space: gym.Space,
+    def estimate_resources(cls, hp: HyperparameterModel, observation_space: gym.Space,
                            action_space: gym.Space) -> tuple[int, int]:
         """(bytes of buffers, network parameters) a job would need, checked against limits before it is
         accepted. The default counts the MLPs ``hidden_sizes`` describes (actor and critic, or Q and target)."""
@@ -158,7 +158,7 @@ class Agent(ABC):
         own = {k.removeprefix("state."): v for k, v in tensors.items() if k.startswith("state.")}
         load_rng_state(self.rng, own, meta["rng"])
         if "optimizer" in meta:
-            load_optimizer_state("optimizer", self.optimizer, own, meta["optimizer"])
+            load_optimizer_state("optimizer", getattr(self, "optimizer"), own, meta["optimizer"])  # noqa: B009
 
 
 class TrainingContext:

@@ -99,6 +99,7 @@ def flat_obs_dim(space: gym.Space) -> int:
     """Input width of a network for this observation space (Discrete is one-hot encoded)."""
     if isinstance(space, spaces.Discrete):
         return int(space.n)
+    assert space.shape is not None, f"{space} has no shape"
     return int(np.prod(space.shape))
 
 

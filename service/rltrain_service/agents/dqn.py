@@ -9,11 +9,12 @@ double DQN (van Hasselt et al., 2016, https://arxiv.org/abs/1509.06461), Huber l
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from gymnasium import spaces
 from pydantic import Field
 
 from rltrain_service.agents.base import Agent, TrainingContext
@@ -188,7 +189,8 @@ class DQN(Agent):
         tensors.update(target)
         observation: dict[str, Any] = {"type": "box"}
         if self.observation_space.__class__.__name__ == "Discrete":
-            observation = {"type": "one_hot", "n": self.obs_dim, "start": int(self.observation_space.start)}
+            observation = {"type": "one_hot", "n": self.obs_dim,
+                           "start": int(cast(spaces.Discrete, self.observation_space).start)}
         spec = {"type": "mlp_q", "layers": layers, "activation": "relu", "observation": observation,
                 "n_actions": self.n_actions}
         return tensors, spec

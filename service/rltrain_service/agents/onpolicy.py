@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
@@ -71,7 +71,8 @@ class ActorCritic(nn.Module):
         self.action_space = action_space
         obs_dim = flat_obs_dim(observation_space)
         self.continuous = isinstance(action_space, spaces.Box)
-        out = int(np.prod(action_space.shape)) if self.continuous else int(action_space.n)
+        out = (int(np.prod(cast(spaces.Box, action_space).shape)) if self.continuous
+               else int(cast(spaces.Discrete, action_space).n))
         self.actor = mlp(obs_dim, hidden, out, activation, out_gain=0.01)
         self.critic = mlp(obs_dim, hidden, 1, activation, out_gain=1.0)
         self.activation = activation
@@ -79,8 +80,9 @@ class ActorCritic(nn.Module):
         self.critic_layers = backprop.linear_layers(self.critic)
         if self.continuous:
             self.log_std = nn.Parameter(torch.full((out,), float(log_std_init)))
-            self.low = torch.as_tensor(action_space.low, dtype=torch.float32)
-            self.high = torch.as_tensor(action_space.high, dtype=torch.float32)
+            box = cast(spaces.Box, action_space)
+            self.low = torch.as_tensor(box.low, dtype=torch.float32)
+            self.high = torch.as_tensor(box.high, dtype=torch.float32)
 
     def encode(self, observations: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(encode_observations(self.observation_space, observations))
@@ -147,9 +149,10 @@ class ActorCritic(nn.Module):
         spec: dict[str, Any] = {"layers": layers, "activation": self.activation, "observation": observation}
         if self.continuous:
             tensors["log_std"] = self.log_std.detach().numpy().copy()
-            spec.update(type="mlp_gaussian", low=self.action_space.low.tolist(), high=self.action_space.high.tolist())
+            box = cast(spaces.Box, self.action_space)
+            spec.update(type="mlp_gaussian", low=box.low.tolist(), high=box.high.tolist())
         else:
-            spec.update(type="mlp_categorical", n_actions=int(self.action_space.n))
+            spec.update(type="mlp_categorical", n_actions=int(cast(spaces.Discrete, self.action_space).n))
         return tensors, spec
 
     def load_policy_tensors(self, tensors: dict[str, np.ndarray]) -> None:
@@ -263,7 +266,7 @@ class VectorCollector:
     def collect(self, n_steps: int, gamma: float, gae_lambda: float) -> Rollout:
         model, obs_dim = self.model, self.obs.shape[1]
         observations = np.zeros((n_steps, self.n, obs_dim), dtype=np.float32)
-        action_shape = (n_steps, self.n, *((model.action_space.shape) if model.continuous else ()))
+        action_shape = (n_steps, self.n, *(cast(spaces.Box, model.action_space).shape if model.continuous else ()))
         actions = torch.zeros(action_shape, dtype=torch.float32 if model.continuous else torch.int64)
         log_probs = torch.zeros((n_steps, self.n))
         values = np.zeros((n_steps, self.n), dtype=np.float32)

@@ -14,13 +14,15 @@ early stop of the epochs once the approximate KL passes ``target_kl``.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
+from gymnasium import spaces
 from pydantic import Field
 
 from rltrain_service.agents import backprop
 from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.common import Hyperparameters as HyperparameterModel
 from rltrain_service.agents.common import clipped_adam_step
 from rltrain_service.agents.onpolicy import ActorCriticAgent, ActorCriticHyperparameters, VectorCollector
 from rltrain_service.envs.catalog import make_vec_env
@@ -68,7 +70,8 @@ class PPO(ActorCriticAgent):
     hp: PPOHyperparameters
 
     @classmethod
-    def check_hyperparameters(cls, hp: PPOHyperparameters, observation_space) -> None:
+    def check_hyperparameters(cls, hp: HyperparameterModel, observation_space: spaces.Space) -> None:
+        assert isinstance(hp, PPOHyperparameters)
         if hp.n_envs * hp.n_steps > 1_000_000:
             raise ValueError("n_steps: n_envs * n_steps may be at most 1,000,000")
 
@@ -97,7 +100,7 @@ class PPO(ActorCriticAgent):
         per_sample = torch.stack([rollout.log_probs, rollout.advantages, rollout.returns, rollout.values])
         one_hot = None
         if not model.continuous:
-            one_hot = torch.zeros(rollout.actions.shape[0], model.action_space.n)
+            one_hot = torch.zeros(rollout.actions.shape[0], int(cast(spaces.Discrete, model.action_space).n))
             one_hot.scatter_(1, rollout.actions.unsqueeze(1), 1.0)
         terms: list[MinibatchTerms] = []
         for _ in range(hp.n_epochs):
@@ -135,6 +138,7 @@ class PPO(ActorCriticAgent):
             std = model.log_std.exp()
             z = (actions - out) / std  # the sampled noise, in units of std
             new_log_prob = (-0.5 * z * z - model.log_std - 0.5 * math.log(2 * math.pi)).sum(1)
+            entropy: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
             entropy = (0.5 + 0.5 * math.log(2 * math.pi) + model.log_std).sum().expand(n)
         else:
             log_p = torch.log_softmax(out, dim=1)
@@ -212,7 +216,7 @@ def update_stats(terms: list[MinibatchTerms], clip: float) -> dict[str, float]:
         p, log_p = (torch.cat(parts) for parts in zip(*(t.entropy for t in terms), strict=True))
         entropy = -(p * log_p).sum(1).mean()
     else:
-        entropy = torch.cat([t.entropy for t in terms]).mean()
+        entropy = torch.cat([cast(torch.Tensor, t.entropy) for t in terms]).mean()
     clip_frac = ((ratio - 1).abs() > clip).float().mean()
     means = torch.stack([pg_loss, v_loss, entropy, approx_kl(terms), clip_frac]).tolist()
     return dict(zip(UPDATE_STATS, means, strict=True))

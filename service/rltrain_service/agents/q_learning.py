@@ -19,6 +19,7 @@ from pydantic import Field
 
 from rltrain_service.agents.base import Agent, TrainingContext
 from rltrain_service.agents.common import ExplorationHyperparameters
+from rltrain_service.agents.common import Hyperparameters as HyperparameterModel
 from rltrain_service.agents.schedules import exponential_decay
 
 MAX_TABLE_STATES = 2_000_000
@@ -75,7 +76,8 @@ class QLearning(Agent):
     hp: QLearningHyperparameters
 
     @classmethod
-    def check_hyperparameters(cls, hp: QLearningHyperparameters, observation_space: gym.Space) -> None:
+    def check_hyperparameters(cls, hp: HyperparameterModel, observation_space: gym.Space) -> None:
+        assert isinstance(hp, QLearningHyperparameters)
         if not isinstance(observation_space, spaces.Box):
             return
         dims = int(np.prod(observation_space.shape))
@@ -112,12 +114,14 @@ class QLearning(Agent):
         if isinstance(observation_space, spaces.Discrete):
             self.edges: list[np.ndarray] | None = None
             self.n_states = int(observation_space.n)
+            self.start = int(observation_space.start)
         else:
             low, high = self._bounds(self.hp, observation_space)
             per_dim = self._bins_per_dim(self.hp, len(low))
             self.edges = [np.linspace(lo, hi, b) for lo, hi, b in zip(low, high, per_dim, strict=True)]
             self.cells = [len(e) + 1 for e in self.edges]
             self.n_states = int(np.prod(self.cells))
+            self.start = 0
         self.q_table = np.zeros((self.n_states, self.n_actions), dtype=np.float64)
         self.alpha = self.hp.learning_rate
 
@@ -129,7 +133,7 @@ class QLearning(Agent):
     def state_index(self, obs: Any) -> int:
         """The table row of one raw observation."""
         if self.edges is None:
-            return int(obs) - int(self.observation_space.start)
+            return int(obs) - self.start
         index = 0
         flat = np.asarray(obs, dtype=np.float64).reshape(-1)
         for value, edges, cells in zip(flat, self.edges, self.cells, strict=True):
@@ -190,7 +194,7 @@ class QLearning(Agent):
     def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         spec: dict[str, Any] = {"type": "q_table", "n_actions": self.n_actions}
         if self.edges is None:
-            spec["observation"] = {"type": "discrete", "start": int(self.observation_space.start)}
+            spec["observation"] = {"type": "discrete", "start": self.start}
         else:
             spec["observation"] = {"type": "bins", "edges": [e.tolist() for e in self.edges]}
         return {"q_table": self.q_table.copy()}, spec

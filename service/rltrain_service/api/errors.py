@@ -59,7 +59,7 @@ def _allowed_methods(request: Request) -> list[str]:
     methods: set[str] = set()
     for route in request.app.router.routes:
         if isinstance(route, APIRoute) and route.matches(request.scope)[0] != Match.NONE:
-            methods |= route.methods - {"HEAD"}
+            methods |= (route.methods or set()) - {"HEAD"}
     return sorted(methods)
 
 

@@ -7,7 +7,7 @@ SQLite file holds the whole state.
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy import (
     JSON,
@@ -20,6 +20,7 @@ from sqlalchemy import (
     Integer,
     LargeBinary,
     String,
+    Table,
     Text,
     TypeDecorator,
     UniqueConstraint,
@@ -170,3 +171,11 @@ class ApiKey(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime)
     revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     last_used_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+# The models' Core tables, typed (``Model.__table__`` is a FromClause to the type checker): the hot
+# writes (events, checkpoints, the heartbeat) go through these, not through the ORM.
+JOBS = cast(Table, Job.__table__)
+EVENTS = cast(Table, Event.__table__)
+CHECKPOINTS = cast(Table, Checkpoint.__table__)
+CHECKPOINT_BLOBS = cast(Table, CheckpointBlob.__table__)

@@ -18,7 +18,7 @@ from sqlalchemy import delete, insert, select
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import CheckpointBlob
+from rltrain_service.db.models import CHECKPOINT_BLOBS, CheckpointBlob
 
 
 class CorruptCheckpoint(Exception):
@@ -51,11 +51,11 @@ class DatabaseCheckpointStore:
         self.db = db
 
     def put(self, session: Session, checkpoint_id: str, payload: bytes) -> None:
-        session.execute(insert(CheckpointBlob.__table__), [{"checkpoint_id": checkpoint_id, "payload": payload}])
+        session.execute(insert(CHECKPOINT_BLOBS), [{"checkpoint_id": checkpoint_id, "payload": payload}])
 
     def delete(self, session: Session, checkpoint_ids: Sequence[str]) -> None:
         if checkpoint_ids:
-            session.execute(delete(CheckpointBlob.__table__).where(CheckpointBlob.checkpoint_id.in_(checkpoint_ids)))
+            session.execute(delete(CHECKPOINT_BLOBS).where(CheckpointBlob.checkpoint_id.in_(checkpoint_ids)))
 
     def fetch(self, checkpoint_id: str) -> bytes | None:
         with self.db.read() as session:

@@ -13,7 +13,7 @@ from sqlalchemy import insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import APPENDED_EVENTS
-from rltrain_service.db.models import Event, Job, utcnow
+from rltrain_service.db.models import EVENTS, Event, Job, utcnow
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
     now = utcnow()
     # One executemany of plain rows: the ORM's unit of work would cost ~10x more per event, and workers
     # write events from the training thread.
-    session.execute(insert(Event.__table__), [
+    session.execute(insert(EVENTS), [
         {"job_id": job_id, "seq": first + i, "type": e.type, "kind": e.kind, "timestep": e.timestep,
          "episode": e.episode, "time": e.time or now, "data": to_jsonable_python(e.data)}
         for i, e in enumerate(events)

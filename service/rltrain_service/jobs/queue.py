@@ -17,7 +17,7 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import Checkpoint, Event, Job, utcnow
+from rltrain_service.db.models import CHECKPOINTS, EVENTS, JOBS, Checkpoint, Event, Job, utcnow
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus, change_status
@@ -130,7 +130,7 @@ def heartbeat(db: Database, claim: Claim, lease_seconds: float, running_seconds:
 
 def _update_held(claim: Claim) -> Any:
     """UPDATE of the job's row that matches only while ``claim`` holds it."""
-    return update(Job.__table__).where(*_held_by(claim))
+    return update(JOBS).where(*_held_by(claim))
 
 
 def _check_held(session: Session, claim: Claim) -> None:
@@ -206,7 +206,7 @@ def _store_checkpoint(session: Session, store: CheckpointStore, job_id: str, new
             .order_by(Checkpoint.pk.desc()).offset(keep - 1)))
         if stale:
             store.delete(session, stale)
-            session.execute(delete(Checkpoint.__table__).where(Checkpoint.id.in_(stale)))
+            session.execute(delete(CHECKPOINTS).where(Checkpoint.id.in_(stale)))
     checkpoint = Checkpoint(
         id=f"ckpt_{secrets.token_hex(8)}", job_id=job_id, kind=new.kind, timestep=new.timestep,
         episode=new.episode, eval_return=new.eval_return, sha256=hashlib.sha256(new.payload).hexdigest(),
@@ -217,8 +217,8 @@ def _store_checkpoint(session: Session, store: CheckpointStore, job_id: str, new
     # event's seq, which is where a job resumed from it picks its history up.
     checkpoint.event_seq = append_events(session, job_id, [*new.pending, NewEvent("checkpoint", public)])
     store.put(session, checkpoint.id, new.payload)
-    row = {c.name: getattr(checkpoint, c.key) for c in Checkpoint.__table__.columns if c.key != "pk"}
-    session.execute(insert(Checkpoint.__table__), [row])
+    row = {c.name: getattr(checkpoint, c.key) for c in CHECKPOINTS.columns if c.key != "pk"}
+    session.execute(insert(CHECKPOINTS), [row])
     return public
 
 
@@ -242,7 +242,7 @@ def supersede_metrics_after(db: Database, claim: Claim, seq: int, message: str) 
     with db.write() as session:
         _check_held(session, claim)
         marked = session.execute(
-            update(Event.__table__)
+            update(EVENTS)
             .where(Event.job_id == claim.job_id, Event.type == "metric", Event.seq > seq, Event.superseded.is_(False))
             .values(superseded=True)
         ).rowcount  # type: ignore[attr-defined]

@@ -83,7 +83,9 @@ def resolve_job(spec: JobCreate, settings: Settings) -> JobSpec:
         raise ValidationFailed.at(["total_timesteps"], f"at most {settings.max_total_timesteps}")
     if spec.total_episodes is not None and spec.total_episodes > settings.max_total_episodes:
         raise ValidationFailed.at(["total_episodes"], f"at most {settings.max_total_episodes}")
-    for loc, value in ((["name"], spec.name), *((["tags", i], t) for i, t in enumerate(spec.tags))):
+    texts: list[tuple[list[str | int], str | None]] = [(["name"], spec.name)]
+    texts += [(["tags", i], tag) for i, tag in enumerate(spec.tags)]
+    for loc, value in texts:
         if value is not None and (len(value) > 200 or any(ord(ch) < 32 for ch in value)):
             raise ValidationFailed.at(loc, "at most 200 printable characters")
 

@@ -46,7 +46,7 @@ def find_idempotent(db: Database, owner: str, key: str, spec: JobCreate) -> Job 
 def active_jobs(db: Database, owner: str) -> int:
     with db.read() as session:
         return session.scalar(select(func.count()).select_from(Job).where(
-            Job.owner == owner, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED])))
+            Job.owner == owner, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED]))) or 0
 
 
 def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None,

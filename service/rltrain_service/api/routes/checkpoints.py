@@ -62,7 +62,7 @@ def download_checkpoint(job_id: str, checkpoint_id: str, db: DatabaseDep, princi
 
 
 def _check_observation(space: spaces.Space, obs: Any, index: int) -> Any:
-    where = ["observations", index]
+    where: list[str | int] = ["observations", index]
     if isinstance(space, spaces.Discrete):
         if isinstance(obs, bool) or not isinstance(obs, int):
             raise ValidationFailed.at(where, f"expected an integer observation, got {type(obs).__name__}")
@@ -74,7 +74,7 @@ def _check_observation(space: spaces.Space, obs: Any, index: int) -> Any:
     except (TypeError, ValueError):
         raise ValidationFailed.at(where, "expected a list of numbers") from None
     if array.shape != space.shape:
-        raise ValidationFailed.at(where, f"expected shape {list(space.shape)}, got {list(array.shape)}")
+        raise ValidationFailed.at(where, f"expected shape {list(space.shape or ())}, got {list(array.shape)}")
     if not np.all(np.isfinite(array)):
         raise ValidationFailed.at(where, "observations must be finite numbers")
     return array
