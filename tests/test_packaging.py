@@ -43,3 +43,34 @@ def test_a_wheel_install_creates_the_schema_with_its_own_migrations(tmp_path):
     engine = create_engine(url)
     assert {"jobs", "events", "checkpoints", "api_keys", "alembic_version"} <= set(inspect(engine).get_table_names())
     engine.dispose()
+
+
+def test_the_sdk_never_imports_the_service():
+    """One direction between the distributions: the service depends on the SDK, not the reverse."""
+    offenders = [str(p.relative_to(REPO)) for p in (REPO / "clients").rglob("*.py")
+                 if "rltrain_service" in p.read_text()]
+    assert offenders == []
+    code = ("import sys, rltrain, rltrain.cli, rltrain.policy, rltrain.checkpoint, rltrain.paths; "
+            "print(sorted(m for m in sys.modules if m.startswith('rltrain_service')))")
+    ran = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert ran.returncode == 0 and ran.stdout.strip() == "[]", ran.stdout + ran.stderr
+
+
+def test_without_the_service_rltrain_says_which_package_has_the_server_commands(monkeypatch):
+    from click.testing import CliRunner
+
+    import rltrain.cli
+
+    monkeypatch.setattr(rltrain.cli, "entry_points", lambda group: [])  # as in an SDK-only install
+    result = CliRunner().invoke(rltrain.cli.main, ["serve"])
+    assert result.exit_code == 2 and "pip install rltrain-service" in result.output
+    assert "serve" not in CliRunner().invoke(rltrain.cli.main, ["--help"]).output.split("Commands:")[1]
+
+
+def test_rltrain_service_is_its_own_console_script_with_the_server_commands():
+    ran = subprocess.run([sys.executable, "-m", "rltrain_service.cli", "--help"], capture_output=True, text=True,
+                         timeout=60)
+    assert ran.returncode == 0 and all(c in ran.stdout for c in ("serve", "worker", "keys"))
+    version = subprocess.run([sys.executable, "-m", "rltrain_service.cli", "--version"], capture_output=True,
+                             text=True, timeout=60)
+    assert version.stdout.strip() == "rltrain-service, version 0.1.0"
