@@ -40,7 +40,7 @@ T = TypeVar("T")
 DEFAULT_API_URL = "http://127.0.0.1:8000"
 API_PREFIX = "/api/v1"
 RETRY_STATUSES = frozenset({429, 502, 503, 504})
-METRICS_PAGE = 5000
+PAGE_SIZE = 5000  # items per request when a flow reads a whole listing
 
 # WebSocket close codes of the events socket (docs/architecture.md).
 WS_CLOSE_BAD_REQUEST = 4400
@@ -192,33 +192,33 @@ def wait(s: Settings, job_id: str, timeout: float, poll_interval: float, clock: 
         yield Sleep(min(poll_interval, max(deadline - clock(), 0.01)))
 
 
-def metrics(s: Settings, job_id: str, kind: str | None, after: int, include_superseded: bool) -> Flow[list[Metric]]:
-    out: list[Metric] = []
+def _all_pages(s: Settings, path: str, params: dict[str, Any], parse: Callable[[Any], T]) -> Flow[list[T]]:
+    """Every item of a paged listing (``{"data": [...], "next_after": seq or null}``) after ``params["after"]``."""
+    out: list[T] = []
     while True:
-        params: dict[str, Any] = {"after": after, "limit": METRICS_PAGE}
-        if kind:
-            params["kind"] = kind
-        if include_superseded:
-            params["include_superseded"] = "true"
-        page = yield from _json(s, "GET", f"/jobs/{job_id}/metrics", dict, params=params)
-        out.extend(Metric.model_validate(m) for m in page["data"])
+        page = yield from _json(s, "GET", path, dict, params={**params, "limit": PAGE_SIZE})
+        out.extend(parse(item) for item in page["data"])
         if page["next_after"] is None:
             return out
-        after = page["next_after"]
+        params = {**params, "after": page["next_after"]}
+
+
+def _history_params(after: int, include_superseded: bool, **extra: Any) -> dict[str, Any]:
+    params: dict[str, Any] = {"after": after, **{k: v for k, v in extra.items() if v}}
+    if include_superseded:
+        params["include_superseded"] = "true"
+    return params
+
+
+def metrics(s: Settings, job_id: str, kind: str | None, after: int, include_superseded: bool) -> Flow[list[Metric]]:
+    return (yield from _all_pages(s, f"/jobs/{job_id}/metrics", _history_params(after, include_superseded, kind=kind),
+                                  Metric.model_validate))
 
 
 def stored_events(s: Settings, job_id: str, after: int, include_superseded: bool) -> Flow[list[Event]]:
     """Every event stored so far after ``after`` (all pages)."""
-    out: list[Event] = []
-    while True:
-        params: dict[str, Any] = {"after": after, "limit": METRICS_PAGE}
-        if include_superseded:
-            params["include_superseded"] = "true"
-        page = yield from _json(s, "GET", f"/jobs/{job_id}/events", dict, params=params)
-        out.extend(Event.model_validate(e) for e in page["data"])
-        if page["next_after"] is None:
-            return out
-        after = page["next_after"]
+    return (yield from _all_pages(s, f"/jobs/{job_id}/events", _history_params(after, include_superseded),
+                                  Event.model_validate))
 
 
 def checkpoints(s: Settings, job_id: str) -> Flow[list[Checkpoint]]:

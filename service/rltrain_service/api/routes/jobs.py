@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response
@@ -104,11 +105,9 @@ def get_metrics(
     """Metrics with ``seq`` greater than ``after``; continue from ``next_after`` until it is null."""
     store.get_job(db, job_id, principal.user)
     with db.read() as session:
-        events: list[Event] = events_after(session, job_id, after, limit + 1, type_="metric", kind=kind,
-                                           include_superseded=include_superseded)
-    page = events[:limit]
-    next_after = page[-1].seq if len(events) > limit else None
-    return {"data": [metric_public(e) for e in page], "next_after": next_after}
+        events = events_after(session, job_id, after, limit + 1, type_="metric", kind=kind,
+                              include_superseded=include_superseded)
+    return _page(events, limit, metric_public)
 
 
 @router.get("/{job_id}/events", response_model=EventsPublic, responses=errors(404))
@@ -125,6 +124,10 @@ def get_events(
     store.get_job(db, job_id, principal.user)
     with db.read() as session:
         events = events_after(session, job_id, after, limit + 1, include_superseded=include_superseded)
+    return _page(events, limit, event_public)
+
+
+def _page(events: list[Event], limit: int, public: Callable[[Event], dict[str, Any]]) -> dict[str, Any]:
+    """One page of a listing read with ``limit + 1`` rows: the rest starts after ``next_after``."""
     page = events[:limit]
-    next_after = page[-1].seq if len(events) > limit else None
-    return {"data": [event_public(e) for e in page], "next_after": next_after}
+    return {"data": [public(e) for e in page], "next_after": page[-1].seq if len(events) > limit else None}
