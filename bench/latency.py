@@ -7,11 +7,13 @@ Three set-ups, each a real ``rltrain serve`` (uvicorn) with 10 subscribers per j
 - ``postgres, standalone worker``: the same on PostgreSQL (``NOTIFY``/``LISTEN``), as a worker on another
   machine would run.
 
-For each job: the job's ``finished_at`` (written by the worker in the transaction that ends it) to the
-moment the last subscriber has read the terminal status event. The events poll is left at its default
-(1 s), so anything well under a second came from the signal. Same machine, same clock.
+For each job (PPO on CartPole-v1 until solved, as bench/service.py runs it): the job's ``finished_at``
+(written by the worker in the transaction that ends it) to the moment the last subscriber has read the
+terminal status event. The events poll is left at the server's default (1 s here), so anything well under
+a second came from the signal. Same machine, same clock. Run from another checkout's tree (``PYTHONPATH``
+and its own venv), it measures that version the same way.
 
-    python -m bench.latency --jobs 20 [--postgres postgresql+psycopg://postgres@127.0.0.1:5432/test]
+    python -m bench.latency --jobs 15 [--postgres postgresql+psycopg://postgres@127.0.0.1:5432/test]
 """
 
 from __future__ import annotations
@@ -37,8 +39,10 @@ from websockets.asyncio.client import connect
 from bench.service import AUTH, KEY, _free_port
 
 SUBSCRIBERS = 10
-JOB = {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 200, "seed": 0,
-       "eval": {"every_timesteps": None, "episodes": 1}}
+# The service benchmark's job (bench/service.py): PPO on CartPole-v1 until solved, about a second here.
+JOB = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 100_000, "seed": 0,
+       "eval": {"every_timesteps": 2500, "episodes": 20}, "stop_on_eval_return": 475.0}
+WARM_UP_JOB = {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 1, "seed": 0}
 
 
 def _wait_healthy(http: httpx.Client, timeout: float = 60) -> None:
@@ -72,7 +76,7 @@ def running(database_url: str | None, standalone_worker: bool) -> Iterator[httpx
         if standalone_worker:
             procs.append(subprocess.Popen([sys.executable, "-m", "rltrain.cli", "worker"], env=env,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        first = http.post("/api/v1/jobs", json={**JOB, "total_episodes": 1}).json()["id"]
+        first = http.post("/api/v1/jobs", json=WARM_UP_JOB).json()["id"]
         deadline = time.monotonic() + 90
         while http.get(f"/api/v1/jobs/{first}").json()["status"] != "succeeded":
             if time.monotonic() > deadline:
@@ -86,9 +90,9 @@ def running(database_url: str | None, standalone_worker: bool) -> Iterator[httpx
             proc.wait(30)
 
 
-def one_job(http: httpx.Client) -> float:
+def one_job(http: httpx.Client, seed: int) -> float:
     """Seconds from the job's finished_at to the last subscriber's read of the terminal event."""
-    job_id = http.post("/api/v1/jobs", json=JOB).json()["id"]
+    job_id = http.post("/api/v1/jobs", json={**JOB, "seed": seed}).json()["id"]
     ws_url = str(http.base_url).replace("http://", "ws://").rstrip("/")
     received: list[float] = []
 
@@ -127,7 +131,8 @@ def postgres_schema_url(base: str) -> tuple[str, object]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--jobs", type=int, default=20)
-    parser.add_argument("--postgres", default="postgresql+psycopg://postgres@127.0.0.1:5432/test")
+    parser.add_argument("--postgres", default="postgresql+psycopg://postgres@127.0.0.1:5432/test",
+                        help="a PostgreSQL database to make a schema in; empty: skip PostgreSQL")
     args = parser.parse_args()
     setups: list[tuple[str, str | None, bool]] = [("sqlite, serve's worker", None, False),
                                                   ("sqlite, standalone worker", None, True)]
@@ -136,11 +141,11 @@ def main() -> None:
         url, drop = postgres_schema_url(args.postgres)
         setups.append(("postgres, standalone worker", url, True))
     print(f"job end -> the last of {SUBSCRIBERS} subscribers has the terminal event, {args.jobs} jobs each "
-          f"(q_learning GridWorld, 200 episodes); events poll at its default 1 s")
+          f"(PPO CartPole-v1 until solved, seeds 0-4); events poll at the server's default")
     try:
         for name, url, standalone in setups:
             with running(url, standalone) as http:
-                lags = sorted(one_job(http) * 1000 for _ in range(args.jobs))
+                lags = sorted(one_job(http, i % 5) * 1000 for i in range(args.jobs))
             print(f"- {name}: median {statistics.median(lags):.1f} ms, max {lags[-1]:.1f} ms "
                   f"(all: {', '.join(f'{x:.0f}' for x in lags)})", flush=True)
     finally:
