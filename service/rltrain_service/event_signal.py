@@ -95,9 +95,14 @@ class LocalSender:
 
 def commit_signal_for(database_url: str) -> LocalSender | None:
     """What a Database calls after a commit with events: the local sockets for SQLite; nothing for
-    PostgreSQL, whose transactions NOTIFY by themselves."""
+    PostgreSQL, whose transactions NOTIFY by themselves (nor where Unix datagram sockets do not exist)."""
     folder = local_socket_dir(database_url)
-    return LocalSender(folder) if folder is not None else None
+    if folder is None or not hasattr(socket, "AF_UNIX"):
+        return None
+    try:
+        return LocalSender(folder)
+    except OSError:
+        return None
 
 
 class LocalListener:
@@ -193,7 +198,7 @@ def listener_for(database_url: str, on_events: OnEvents) -> LocalListener | Post
     if make_url(database_url).get_backend_name() == "postgresql":
         return PostgresListener(database_url, on_events)
     folder = local_socket_dir(database_url)
-    if folder is None:
+    if folder is None or not hasattr(socket, "AF_UNIX"):
         log.warning("event signal: no local socket for %s; events are found by polling", database_url)
         return None
     return LocalListener(folder, on_events)
