@@ -13,6 +13,7 @@ import logging
 import signal
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import click
@@ -20,6 +21,7 @@ from sqlalchemy import inspect
 from sqlalchemy.engine import make_url
 
 from rltrain_service import __version__
+from rltrain_service.db.engine import Database
 from rltrain_service.db.migrate import upgrade_to_head
 from rltrain_service.settings import Settings
 
@@ -43,7 +45,6 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
 
     from rltrain_service.api.app import create_app
     from rltrain_service.auth import ensure_first_key
-    from rltrain_service.db.engine import Database
     from rltrain_service.worker.processes import WorkerPool
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -121,16 +122,15 @@ class NoDatabase(click.ClickException):
     """``keys`` found no rltrain database where the settings point."""
 
 
-def existing_database(settings: Settings) -> Any:
-    """The configured database, if it exists and has rltrain's schema; ``keys`` never creates one."""
-    from rltrain_service.db.engine import Database
-
+def existing_database(settings: Settings) -> tuple[Database, str]:
+    """The configured database, if it exists and has rltrain's schema, and where it is (for messages);
+    ``keys`` never creates one."""
     url = settings.resolved_database_url()
     where = f"{shown_url(url)} (from RLTRAIN_DATABASE_URL)" if settings.database_url else (
         f"{shown_url(url)} (under the data dir {settings.data_dir}; set RLTRAIN_DATA_DIR or RLTRAIN_DATABASE_URL "
         f"to use another)")
     parsed = make_url(url)
-    if parsed.get_backend_name() == "sqlite" and not (parsed.database and _exists(parsed.database)):
+    if parsed.get_backend_name() == "sqlite" and not (parsed.database and Path(parsed.database).is_file()):
         raise NoDatabase(f"no rltrain database at {where}; `rltrain serve` creates it on its first start")
     db = Database(url)
     try:
@@ -142,12 +142,6 @@ def existing_database(settings: Settings) -> Any:
         db.dispose()
         raise NoDatabase(f"{where} is not an rltrain database (no api_keys table); run `rltrain serve` on it first")
     return db, where
-
-
-def _exists(path: str) -> bool:
-    import os
-
-    return os.path.isfile(path)
 
 
 def keys(action: str, user: str | None = None, name: str | None = None, key_id: str | None = None) -> None:

@@ -41,6 +41,16 @@ def get_principal(request: Request,
     return principal
 
 
+def _route_query_names(route: APIRoute) -> frozenset[str]:
+    """The query parameters an operation takes (its own and its dependencies'), worked out once per route
+    and kept on the route."""
+    names: frozenset[str] | None = getattr(route, "_rltrain_query_names", None)
+    if names is None:
+        names = frozenset(_query_names(route.dependant))
+        route._rltrain_query_names = names  # type: ignore[attr-defined]
+    return names
+
+
 def _query_names(dependant: Dependant) -> set[str]:
     names = {param.alias for param in dependant.query_params}
     for sub in dependant.dependencies:
@@ -54,7 +64,7 @@ def reject_unknown_query_parameters(request: Request) -> None:
     route = request.scope.get("route")
     if not isinstance(route, APIRoute):
         return
-    known = _query_names(route.dependant)
+    known = _route_query_names(route)
     unknown = [name for name in request.query_params if name not in known]
     if unknown:
         accepted = ", ".join(sorted(known)) or "none"

@@ -207,17 +207,16 @@ def _store_checkpoint(session: Session, store: CheckpointStore, job_id: str, new
         if stale:
             store.delete(session, stale)
             session.execute(delete(CHECKPOINTS).where(Checkpoint.id.in_(stale)))
-    checkpoint = Checkpoint(
-        id=f"ckpt_{secrets.token_hex(8)}", job_id=job_id, kind=new.kind, timestep=new.timestep,
-        episode=new.episode, eval_return=new.eval_return, sha256=hashlib.sha256(new.payload).hexdigest(),
-        size_bytes=len(new.payload), created_at=utcnow(),
-    )
-    public = checkpoint_public(checkpoint)
+    row: dict[str, Any] = {
+        "id": f"ckpt_{secrets.token_hex(8)}", "job_id": job_id, "kind": new.kind, "timestep": new.timestep,
+        "episode": new.episode, "eval_return": new.eval_return, "sha256": hashlib.sha256(new.payload).hexdigest(),
+        "size_bytes": len(new.payload), "created_at": utcnow(),
+    }
+    public = checkpoint_public(Checkpoint(**row))
     # The metrics written before it, then the checkpoint event, in one insert; the row records the
     # event's seq, which is where a job resumed from it picks its history up.
-    checkpoint.event_seq = append_events(session, job_id, [*new.pending, NewEvent("checkpoint", public)])
-    store.put(session, checkpoint.id, new.payload)
-    row = {c.name: getattr(checkpoint, c.key) for c in CHECKPOINTS.columns if c.key != "pk"}
+    row["event_seq"] = append_events(session, job_id, [*new.pending, NewEvent("checkpoint", public)])
+    store.put(session, row["id"], new.payload)
     session.execute(insert(CHECKPOINTS), [row])
     return public
 
