@@ -23,7 +23,7 @@ from bench.agents import EVAL_EPISODES, EVAL_EVERY, ours
 from rltrain_service.jobs.status import JobStatus
 
 SUBSCRIBERS = 10
-KEY = "rlt_bench-operator-key"
+KEY = "rlt_bench-operator-key-at-least-32-characters"
 AUTH = {"Authorization": f"Bearer {KEY}"}
 
 

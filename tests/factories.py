@@ -19,9 +19,9 @@ def gridworld_spec(**overrides: Any) -> dict[str, Any]:
     return spec
 
 
-def add_job(db: Database, **overrides: Any):
+def add_job(db: Database, owner: str = "local", **overrides: Any):
     spec = JobCreate.model_validate(gridworld_spec(**overrides))
-    return create_job(db, spec, resolve_job(spec, Settings()))[0]
+    return create_job(db, spec, resolve_job(spec, Settings()), owner=owner)[0]
 
 
 def wait_until_succeeded(db: Database, job_id: str, timeout: float, what: str) -> None:

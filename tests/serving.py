@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 
 REPO = Path(__file__).resolve().parents[1]
-OPERATOR_KEY = "rlt_test-operator-key-for-e2e"
+OPERATOR_KEY = "rlt_test-operator-key-for-e2e-at-least-32-chars"
 AUTH = {"Authorization": f"Bearer {OPERATOR_KEY}"}
 
 

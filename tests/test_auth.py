@@ -93,8 +93,9 @@ def test_operator_key_is_always_valid(tmp_path, database_url):
     from rltrain_service.api.app import create_app
     from rltrain_service.settings import Settings
 
-    app = create_app(Settings(data_dir=tmp_path, database_url=database_url, api_key="rlt_operator"))
-    with TestClient(app, headers={"Authorization": "Bearer rlt_operator"}) as operator:
+    app = create_app(Settings(data_dir=tmp_path, database_url=database_url,
+                              api_key="rlt_operator-key-of-at-least-32-characters"))
+    with TestClient(app, headers={"Authorization": "Bearer rlt_operator-key-of-at-least-32-characters"}) as operator:
         job = operator.post(f"{API}/jobs", json=gridworld_spec()).json()
         assert operator.get(f"{API}/jobs/{job['id']}").status_code == 200
 

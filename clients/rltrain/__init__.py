@@ -41,6 +41,7 @@ from rltrain._models import (
     JobPage,
     Metric,
     PolicyTable,
+    ResumeInfo,
 )
 from rltrain.checkpoint import CheckpointFormatError, read_checkpoint
 from rltrain.policy import Policy
@@ -68,6 +69,7 @@ __all__ = [
     "PolicyTable",
     "RLTrainError",
     "RateLimited",
+    "ResumeInfo",
     "ServerError",
     "Timeout",
     "TransportError",

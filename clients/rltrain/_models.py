@@ -65,6 +65,16 @@ class JobError(_Model):
     message: str
 
 
+class ResumeInfo(_Model):
+    """Where a job's latest attempt resumed from (``started_over``: from timestep 0)."""
+
+    attempt: int
+    checkpoint_id: str | None = None
+    timestep: int = 0
+    corrupt_skipped: int = 0
+    started_over: bool = False
+
+
 class Job(_Model):
     """A training job as the server reports it."""
 
@@ -91,6 +101,8 @@ class Job(_Model):
     checkpoint: dict[str, Any] = {}
     stop_on_eval_return: float | None = None
     time_limit_seconds: float | None = None
+    stale_since: datetime | None = None  # running, but its worker stopped heartbeating at this time
+    last_resume: ResumeInfo | None = None
 
     @property
     def is_finished(self) -> bool:

@@ -56,6 +56,13 @@ class Policy:
         else:
             raise CheckpointFormatError(f"unknown policy type {kind!r}; upgrade the rltrain SDK")
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays this policy holds (the API budgets its cache of policies with it)."""
+        if self.spec.get("type") == "q_table":
+            return int(self._q_table.nbytes + sum(e.nbytes for e in self._edges or []))
+        return int(sum(w.nbytes + b.nbytes for w, b in self._layers))
+
     @classmethod
     def from_bytes(cls, payload: bytes) -> Policy:
         """Load a policy from checkpoint bytes (as downloaded)."""

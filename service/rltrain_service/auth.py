@@ -26,6 +26,8 @@ from rltrain_service.settings import Settings
 KEY_PREFIX = "rlt_"
 OPERATOR = "operator"
 LOCAL = "local"
+#: Users no key may be created for: ``operator`` is the operator key's, ``local`` everyone's with auth off.
+RESERVED_USERS = frozenset({OPERATOR, LOCAL})
 LAST_USED_RESOLUTION = timedelta(minutes=1)
 
 log = logging.getLogger("rltrain.api")
@@ -47,6 +49,9 @@ def create_key(db: Database, user: str, name: str | None = None) -> tuple[ApiKey
     """A new key for ``user``; the secret is returned once and only its hash is stored."""
     if not user or len(user) > 100 or not user.replace("-", "").replace("_", "").replace(".", "").isalnum():
         raise ValueError("user names are 1-100 letters, digits, '-', '_' or '.'")
+    if user.lower() in RESERVED_USERS:
+        raise ValueError(f"the user name '{user}' is reserved (the operator key's and the no-auth user's); "
+                         "pick another")
     secret = KEY_PREFIX + secrets.token_urlsafe(32)
     row = ApiKey(id=f"key_{secrets.token_hex(6)}", user=user, name=name, prefix=secret[:10],
                  key_hash=hash_key(secret), created_at=utcnow())
@@ -81,6 +86,8 @@ def authenticate(db: Database, settings: Settings, presented: str | None) -> Pri
         row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(presented)))
     if row is None or row.revoked_at is not None:
         raise Unauthorized("invalid or revoked API key")
+    if row.user.lower() in RESERVED_USERS:  # made before the names were reserved: it must not act as them
+        raise Unauthorized(f"this key's user name '{row.user}' is reserved; create a key for another user")
     _note_use(db, row)
     return Principal(row.user, row.id)
 
@@ -113,7 +120,7 @@ def ensure_first_key(db: Database, settings: Settings) -> str | None:
     if any(k.revoked_at is None for k in list_keys(db)):
         return None
     _, secret = create_key(db, "default", "created on first start")
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    settings.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
     fd = os.open(settings.key_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(secret + "\n")

@@ -42,6 +42,14 @@ class Result(BaseModel):
     mean_return_last_100: float | None
 
 
+class ResumeInfo(BaseModel):
+    attempt: int = Field(..., description="The attempt that resumed.")
+    checkpoint_id: str | None = Field(..., description="The checkpoint it resumed from; null: from the start.")
+    timestep: int
+    corrupt_skipped: int = Field(..., description="Newer checkpoints skipped because they were corrupt.")
+    started_over: bool = Field(..., description="True when no checkpoint could be resumed from.")
+
+
 class JobPublic(JobSpec):
     """A job as the API shows it: its resolved spec (every option, defaults filled in) and its state."""
 
@@ -59,6 +67,10 @@ class JobPublic(JobSpec):
     progress: Progress
     result: Result
     error: ErrorInfo | None
+    stale_since: datetime | None = Field(
+        None, description="A running job whose worker stopped heartbeating: its last heartbeat. The job goes "
+                          "back to the queue when its lease expires (a cancel lands at once).")
+    last_resume: ResumeInfo | None = Field(None, description="Where the latest attempt resumed from.")
 
 
 class JobsPublic(BaseModel):

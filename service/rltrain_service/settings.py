@@ -4,10 +4,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from rltrain.paths import KEY_FILE_NAME, default_data_dir
+
+#: The shortest operator key ``serve`` accepts (the keys it creates are 47 characters).
+MIN_OPERATOR_KEY_LENGTH = 32
+#: A lease must outlast this many heartbeats: one late beat must never cost a worker its job.
+MIN_HEARTBEATS_PER_LEASE = 4
+#: A running job whose last heartbeat is this many heartbeat intervals old is shown ``stale_since``.
+STALE_HEARTBEATS = 5
 
 
 class Settings(BaseSettings):
@@ -48,9 +55,14 @@ class Settings(BaseSettings):
     max_total_timesteps: int = Field(10_000_000, ge=1)
     max_total_episodes: int = Field(1_000_000, ge=1)
     max_predict_observations: int = Field(1024, ge=1)
+    predict_cache_bytes: int = Field(
+        256 * 2**20, ge=0, description="Memory the API may keep parsed policies in, for /predict and /policy.")
 
     auth: bool = Field(True, description="Require API keys (RLTRAIN_AUTH=false or --no-auth: loopback only).")
-    api_key: str | None = Field(None, description="An operator key, always valid (user 'operator').")
+    api_key: str | None = Field(
+        None, description=f"An operator key, always valid (user 'operator'); at least {MIN_OPERATOR_KEY_LENGTH} "
+                          "characters.",
+    )
     max_active_jobs_per_user: int = Field(100, ge=1, description="Queued, running and paused jobs per user.")
     max_submissions_per_minute: int = Field(120, ge=1, description="POST /jobs per user per minute (then 429).")
     max_eval_episodes: int = Field(100, ge=1, description="Episodes per evaluation.")
@@ -60,6 +72,29 @@ class Settings(BaseSettings):
     plugins: list[str] = Field(
         default_factory=list, description="Modules imported at start-up that may register agents."
     )
+
+    @field_validator("api_key")
+    @classmethod
+    def _long_enough(cls, key: str | None) -> str | None:
+        if key is not None and len(key) < MIN_OPERATOR_KEY_LENGTH:
+            raise ValueError(f"the operator key (RLTRAIN_API_KEY) must be at least {MIN_OPERATOR_KEY_LENGTH} "
+                             f"characters, not {len(key)}; "
+                             "`python -c 'import secrets; print(secrets.token_urlsafe(32))'` makes one")
+        return key
+
+    @model_validator(mode="after")
+    def _lease_outlasts_heartbeats(self) -> Settings:
+        if self.lease_seconds < MIN_HEARTBEATS_PER_LEASE * self.heartbeat_interval:
+            raise ValueError(
+                f"lease_seconds ({self.lease_seconds}) must be at least {MIN_HEARTBEATS_PER_LEASE} heartbeat "
+                f"intervals ({MIN_HEARTBEATS_PER_LEASE} x {self.heartbeat_interval} s): a shorter lease expires "
+                "while its worker is alive, and another worker redoes the job")
+        return self
+
+    @property
+    def stale_after_seconds(self) -> float:
+        """How old a running job's last heartbeat is when its worker counts as gone."""
+        return STALE_HEARTBEATS * self.heartbeat_interval
 
     @property
     def key_file(self) -> Path:

@@ -11,7 +11,9 @@ from rltrain_service import __version__
 from rltrain_service.api.deps import get_principal, reject_unknown_query_parameters
 from rltrain_service.api.errors import BodySizeLimit, install_error_handlers
 from rltrain_service.api.event_feed import EventFeed
+from rltrain_service.api.key_watch import KeyWatch
 from rltrain_service.api.openapi import COMMON, install_offline_docs, install_openapi, operation_id
+from rltrain_service.api.policy_cache import PolicyCache
 from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, jobs
 from rltrain_service.db.engine import Database
@@ -31,6 +33,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.db = Database(settings.resolved_database_url())
         app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
+        app.state.key_watch = KeyWatch(app.state.db)
         # Whoever commits a job's events (this process, a local worker, one on another machine) says so
         # through the backend's signal; the feed wakes the job's sockets at once (event_signal.py).
         listener = listener_for(settings.resolved_database_url(), app.state.event_feed.advance)
@@ -43,6 +46,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
             if listener is not None:
                 await listener.stop()
             await app.state.event_feed.close()
+            await app.state.key_watch.close()
             app.state.db.dispose()
 
     app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
@@ -52,6 +56,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     app.state.settings = settings
     app.state.on_job_queued = on_job_queued or (lambda: None)
     app.state.submission_limiter = SubmissionLimiter(settings.max_submissions_per_minute)
+    app.state.policy_cache = PolicyCache(settings.predict_cache_bytes)
     install_error_handlers(app)
 
     # Every HTTP route needs a key (when auth is on). FastAPI's router dependencies do not reach

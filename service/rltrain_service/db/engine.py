@@ -8,8 +8,10 @@ which under WAL never blocks a writer.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
+from pathlib import Path
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
@@ -38,10 +40,7 @@ class Database:
         self.notifies = parsed.get_backend_name() == "postgresql"
         self.on_commit = on_commit if on_commit is not None else commit_signal_for(url)
         if self.is_sqlite:
-            if parsed.database and parsed.database != ":memory:":
-                from pathlib import Path
-
-                Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+            prepare_sqlite_file(url)
             self.engine: Engine = create_engine(url, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000})
             _configure_sqlite(self.engine)
         else:
@@ -79,6 +78,21 @@ class Database:
         close = getattr(self.on_commit, "close", None)
         if close is not None:
             close()
+
+
+def prepare_sqlite_file(url: str) -> None:
+    """Create a SQLite database's folder (0700) and empty file (0600) before SQLite would, with the default
+    umask, make them readable by every local user; SQLite gives the -wal and -shm files the database
+    file's mode. Existing files and folders keep theirs."""
+    database = make_url(url).database
+    if make_url(url).get_backend_name() != "sqlite" or not database or database == ":memory:":
+        return
+    path = Path(database)
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except FileExistsError:
+        pass
 
 
 def _configure_sqlite(engine: Engine) -> None:

@@ -100,6 +100,8 @@ class Job(Base):
     running_seconds: Mapped[float] = mapped_column(Float, default=0.0)
     idempotency_key: Mapped[str | None] = mapped_column(String(200))
     request_fingerprint: Mapped[str | None] = mapped_column(String(64))
+    # Where the latest attempt resumed from (worker/attempt.py); None for a job that never resumed.
+    last_resume: Mapped[dict[str, Any] | None] = mapped_column(JSON)
 
     __table_args__ = (
         Index("ix_jobs_queue", "status", "priority", "pk"),

@@ -36,7 +36,8 @@ class Claim:
 
 
 def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
-    """Give jobs whose worker stopped heartbeating back to the queue; fail those out of attempts.
+    """Give jobs whose worker stopped heartbeating back to the queue; fail those out of attempts; end those
+    whose owner asked for a cancel or a pause as that.
 
     Returns the ids it moved. Safe to call from every worker: each job moves once, in one transaction.
     """
@@ -51,7 +52,11 @@ def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
         ).all()
         for job in expired:
             note = NewEvent("log", {"level": "warning", "message": f"lease of worker {job.worker_id} expired"})
-            if job.attempts >= max_attempts:
+            if job.cancel_requested:  # its owner asked for it to stop: it must not start again
+                change_status(session, job, JobStatus.CANCELLED, events_before=[note])
+            elif job.pause_requested:  # paused at its latest checkpoint; a resume continues from there
+                change_status(session, job, JobStatus.PAUSED, events_before=[note])
+            elif job.attempts >= max_attempts:
                 change_status(session, job, JobStatus.FAILED, error_code="worker_lost",
                               error_message=f"the worker stopped heartbeating on each of {job.attempts} attempts",
                               events_before=[note])
@@ -235,9 +240,11 @@ def finish_job(db: Database, store: CheckpointStore, claim: Claim, status: JobSt
         change_status(session, job, status, error_code=error_code, error_message=error_message)
 
 
-def supersede_metrics_after(db: Database, claim: Claim, seq: int, message: str) -> int:
-    """Mark the metrics after ``seq`` (what earlier attempts wrote past the checkpoint this one resumes
-    from) superseded, and log ``message``; return how many were marked."""
+def record_resume(db: Database, claim: Claim, seq: int, message: str, last_resume: dict[str, Any], *,
+                  level: str = "info") -> int:
+    """Record where this attempt resumes from: mark the metrics after ``seq`` (what earlier attempts wrote
+    past that checkpoint) superseded, log ``message``, and set the job's ``last_resume``; return how many
+    metrics were marked."""
     with db.write() as session:
         _check_held(session, claim)
         marked = session.execute(
@@ -245,8 +252,9 @@ def supersede_metrics_after(db: Database, claim: Claim, seq: int, message: str) 
             .where(Event.job_id == claim.job_id, Event.type == "metric", Event.seq > seq, Event.superseded.is_(False))
             .values(superseded=True)
         ).rowcount  # type: ignore[attr-defined]
+        session.execute(_update_held(claim).values(last_resume=last_resume))
         append_events(session, claim.job_id, [NewEvent("log", {
-            "level": "info", "message": message, "superseded_after_seq": seq, "superseded_metrics": marked})])
+            "level": level, "message": message, "superseded_after_seq": seq, "superseded_metrics": marked})])
         return int(marked)
 
 

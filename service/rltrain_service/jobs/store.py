@@ -5,19 +5,25 @@ from __future__ import annotations
 import base64
 import binascii
 import hashlib
+import logging
 import secrets
+from collections.abc import Callable
+from typing import TypeVar
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
+from rltrain.checkpoint import CheckpointFormatError
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint, Job, utcnow
 from rltrain_service.errors import Conflict, NotFound, RateLimited, ValidationFailed
 from rltrain_service.jobs.checkpoint_store import CorruptCheckpoint, checkpoint_store, read_verified
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus, change_status
-from rltrain_service.jobs.views import status_event_data
+from rltrain_service.jobs.views import stale_since, status_event_data
 from rltrain_service.spec import JobCreate, JobSpec
+
+log = logging.getLogger("rltrain.api")
 
 
 def new_id(prefix: str) -> str:
@@ -137,14 +143,24 @@ def list_jobs(db: Database, *, owner: str, status: str | None, agent: str | None
     return jobs[:limit], next_cursor
 
 
-def request_cancel(db: Database, job_id: str, owner: str | None = None) -> Job:
-    """Cancel a queued or paused job at once; ask a running job's worker to stop (within about a second)."""
+def request_cancel(db: Database, job_id: str, owner: str | None = None,
+                   stale_after_seconds: float | None = None) -> Job:
+    """Cancel a queued or paused job at once; ask a running job's worker to stop (within about a second).
+
+    A running job whose worker stopped heartbeating ``stale_after_seconds`` ago is cancelled at once: its
+    lease goes with the status, so the worker, should it come back, can write nothing more (the queue's
+    fencing), and no other worker claims it when the lease would have expired.
+    """
     with db.write() as session:
         job = _owned_for_update(session, job_id, owner)
         if JobStatus(job.status).is_terminal():
             raise Conflict(f"job '{job_id}' already {job.status}", detail={"status": job.status})
-        if job.status in (JobStatus.QUEUED, JobStatus.PAUSED):
-            change_status(session, job, JobStatus.CANCELLED)
+        gone = stale_after_seconds is not None and stale_since(job, stale_after_seconds) is not None
+        if job.status in (JobStatus.QUEUED, JobStatus.PAUSED) or gone:
+            message = (f"cancelled while its worker {job.worker_id} was not heartbeating "
+                       f"(last at {job.heartbeat_at:%H:%M:%S} UTC)")
+            note = [NewEvent("log", {"level": "warning", "message": message})] if gone else []
+            change_status(session, job, JobStatus.CANCELLED, events_before=note)
         else:
             job.cancel_requested = True
     return job
@@ -182,28 +198,47 @@ def list_checkpoints(db: Database, job_id: str, owner: str | None = None) -> lis
         return list(session.scalars(select(Checkpoint).where(Checkpoint.job_id == job_id).order_by(Checkpoint.pk)))
 
 
-def get_checkpoint(db: Database, job_id: str, ref: str, owner: str | None = None) -> Checkpoint:
-    """A checkpoint's row by id, or ``best`` (highest eval return) or ``latest`` (most recent)."""
+def checkpoint_candidates(db: Database, job_id: str, ref: str, owner: str | None = None) -> list[Checkpoint]:
+    """The checkpoints ``ref`` may stand for, in the order to try them: for an id, that one; for ``best``,
+    every checkpoint by eval return, best first (a job without evaluations: newest first); for
+    ``latest``, newest first. A reader takes the first intact one (``first_intact``)."""
     get_job(db, job_id, owner)
     query = select(Checkpoint).where(Checkpoint.job_id == job_id)
     if ref == "latest":
         query = query.order_by(Checkpoint.timestep.desc(), Checkpoint.pk.desc())
     elif ref == "best":
-        # The best evaluation; a job without evaluations falls back to its latest checkpoint.
         query = query.order_by(Checkpoint.eval_return.is_(None), Checkpoint.eval_return.desc(),
-                               Checkpoint.pk.desc())
+                               Checkpoint.timestep.desc(), Checkpoint.pk.desc())
     else:
         query = query.where(Checkpoint.id == ref)
     with db.read() as session:
-        checkpoint = session.scalars(query.limit(1)).first()
-    if checkpoint is None:
+        candidates = list(session.scalars(query))
+    if not candidates:
         raise NotFound(f"job '{job_id}' has no checkpoint '{ref}'")
-    return checkpoint
+    return candidates
+
+
+T = TypeVar("T")
+
+
+def first_intact(candidates: list[Checkpoint], read: Callable[[Checkpoint], T]) -> T:
+    """``read`` of the first candidate that is intact. One that is corrupt (``read`` raises
+    CorruptCheckpoint or CheckpointFormatError) is logged and skipped; 409 when none is left."""
+    problems = []
+    for checkpoint in candidates:
+        try:
+            return read(checkpoint)
+        except (CorruptCheckpoint, CheckpointFormatError) as exc:
+            problems.append(str(exc))
+            if len(candidates) > 1:
+                log.warning("job %s: skipping checkpoint %s, which is corrupt (%s); trying the next one",
+                            checkpoint.job_id, checkpoint.id, exc)
+    if len(candidates) == 1:
+        raise Conflict(problems[0], detail={"checkpoint_id": candidates[0].id})
+    raise Conflict(f"none of the job's {len(candidates)} checkpoints is intact: {'; '.join(problems[:3])}",
+                   detail={"corrupt": [c.id for c in candidates]})
 
 
 def checkpoint_bytes(db: Database, checkpoint: Checkpoint) -> bytes:
-    """The checkpoint's bytes from the checkpoint store, checked against its sha256 (409 when corrupt)."""
-    try:
-        return read_verified(checkpoint_store(db), checkpoint.id, checkpoint.sha256)
-    except CorruptCheckpoint as exc:
-        raise Conflict(str(exc)) from None
+    """The checkpoint's bytes from the checkpoint store, checked against its sha256 (raises CorruptCheckpoint)."""
+    return read_verified(checkpoint_store(db), checkpoint.id, checkpoint.sha256)

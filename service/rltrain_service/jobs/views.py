@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from datetime import datetime, timedelta
 from typing import Any
 
-from rltrain_service.db.models import Checkpoint, Job
+from rltrain_service.db.models import Checkpoint, Job, utcnow
 
 
 def job_progress(job: Job) -> dict[str, Any]:
@@ -39,7 +40,15 @@ def job_error(job: Job) -> dict[str, str] | None:
     return {"code": job.error_code, "message": job.error_message or ""}
 
 
-def job_public(job: Job) -> dict[str, Any]:
+def stale_since(job: Job, stale_after_seconds: float) -> datetime | None:
+    """When a running job's worker last heartbeated, if that is so long ago that it counts as gone (the
+    lease has not expired yet, so no other worker has taken the job over); otherwise None."""
+    if job.status != "running" or job.heartbeat_at is None:
+        return None
+    return job.heartbeat_at if utcnow() - job.heartbeat_at > timedelta(seconds=stale_after_seconds) else None
+
+
+def job_public(job: Job, stale_after_seconds: float) -> dict[str, Any]:
     """The JobPublic of a stored job: its spec as stored, then its state."""
     return {
         **job.spec,
@@ -60,6 +69,8 @@ def job_public(job: Job) -> dict[str, Any]:
             "mean_return_last_100": job.mean_return_last_100,
         },
         "error": job_error(job),
+        "stale_since": stale_since(job, stale_after_seconds),
+        "last_resume": job.last_resume,
     }
 
 

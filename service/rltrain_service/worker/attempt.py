@@ -24,13 +24,13 @@ from rltrain_service.jobs.queue import (
     finish_job,
     heartbeat,
     load_claimed_job,
-    supersede_metrics_after,
+    record_resume,
 )
 from rltrain_service.jobs.status import JobStatus, StopReason
 from rltrain_service.settings import Settings
 from rltrain_service.spec import JobSpec
 from rltrain_service.worker.hooks import JobHooks
-from rltrain_service.worker.resume import latest_resume_point
+from rltrain_service.worker.resume import ResumeSearch, latest_resume_point
 
 log = logging.getLogger("rltrain.worker")
 
@@ -81,6 +81,28 @@ class Heartbeat(threading.Thread):
                 log.exception("heartbeat for %s failed", self.claim.job_id)
 
 
+def _record_resume(db: Database, claim: Claim, last_seq: int, search: ResumeSearch) -> None:
+    """What earlier attempts wrote after the resume point is redone by this one: hide it, so the job's
+    history reads as one run, and say where this attempt starts (in the job's events and ``last_resume``).
+    Without a resume point, it starts from zero."""
+    resume = search.point
+    last_resume = {"attempt": claim.attempt, "checkpoint_id": resume.checkpoint_id if resume else None,
+                   "timestep": resume.timesteps if resume else 0, "corrupt_skipped": search.corrupt,
+                   "started_over": resume is None}
+    if resume is not None:
+        after = resume.event_seq or last_seq
+        message = (f"attempt {claim.attempt} resumes from checkpoint {resume.checkpoint_id} "
+                   f"at timestep {resume.timesteps}")
+    else:
+        after = 0
+        message = f"attempt {claim.attempt} resumes from the start (no resumable checkpoint)"
+        if search.corrupt:
+            message = (f"attempt {claim.attempt} starts over from timestep 0: all {search.corrupt} of its "
+                       "checkpoints are corrupt")
+    level = "warning" if search.corrupt else "info"
+    record_resume(db, claim, after, message, last_resume, level=level)
+
+
 def run_attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
                 shutdown: threading.Event) -> Outcome:
     """Train the claimed job until it ends, stops or loses its lease; record and return the outcome."""
@@ -95,16 +117,12 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
     job = load_claimed_job(db, claim)
     spec = JobSpec.model_validate(job.spec)
     hooks = JobHooks(db, store, claim, settings.metrics_flush_interval, spec.checkpoint.keep_last, threading.Event())
-    resume = latest_resume_point(db, store, job.id)
+    search = latest_resume_point(db, store, job.id)
+    resume = search.point
     if resume is not None:
         hooks.timesteps, hooks.episodes = resume.timesteps, resume.episodes
     if claim.attempt > 1:
-        # What earlier attempts wrote after the resume point is redone by this one: hide it, so the job's
-        # history reads as one run. Without a resume point, this attempt starts from zero.
-        after = (resume.event_seq or job.last_seq) if resume is not None else 0
-        where = (f"checkpoint {resume.checkpoint_id} at timestep {resume.timesteps}" if resume is not None
-                 else "the start (no resumable checkpoint)")
-        supersede_metrics_after(db, claim, after, f"attempt {claim.attempt} resumes from {where}")
+        _record_resume(db, claim, job.last_seq, search)
     beat = Heartbeat(db, claim, settings, hooks, shutdown, job.running_seconds, spec.time_limit_seconds)
     beat.start()
     try:

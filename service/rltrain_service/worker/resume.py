@@ -34,8 +34,17 @@ class ResumePoint:
         return int(self.metadata["context"]["episodes"])
 
 
-def latest_resume_point(db: Database, store: CheckpointStore, job_id: str) -> ResumePoint | None:
-    """The newest good checkpoint with training state, or None.
+@dataclass(frozen=True)
+class ResumeSearch:
+    """What a requeued job resumes from: its newest good checkpoint (None: from the start), and how many
+    newer ones were skipped as corrupt."""
+
+    point: ResumePoint | None
+    corrupt: int
+
+
+def latest_resume_point(db: Database, store: CheckpointStore, job_id: str) -> ResumeSearch:
+    """The newest good checkpoint with training state, if any.
 
     A checkpoint whose bytes do not match its sha256, or that does not decode, is skipped (and the
     skip is logged to the job's events); the one before it is used instead.
@@ -45,18 +54,21 @@ def latest_resume_point(db: Database, store: CheckpointStore, job_id: str) -> Re
             select(Checkpoint.id, Checkpoint.sha256, Checkpoint.event_seq).where(Checkpoint.job_id == job_id)
             .order_by(Checkpoint.timestep.desc(), Checkpoint.pk.desc())
         ).all()
+    corrupt = 0
     for checkpoint_id, sha256, event_seq in rows:
         try:
             checkpoint = read_checkpoint(read_verified(store, checkpoint_id, sha256))
         except CorruptCheckpoint as exc:
             _skip(db, job_id, checkpoint_id, exc.why)
+            corrupt += 1
             continue
         except CheckpointFormatError as exc:
             _skip(db, job_id, checkpoint_id, str(exc))
+            corrupt += 1
             continue
         if "context" in checkpoint.metadata and "state" in checkpoint.metadata:
-            return ResumePoint(checkpoint_id, event_seq, checkpoint.tensors, checkpoint.metadata)
-    return None
+            return ResumeSearch(ResumePoint(checkpoint_id, event_seq, checkpoint.tensors, checkpoint.metadata), corrupt)
+    return ResumeSearch(None, corrupt)
 
 
 def _skip(db: Database, job_id: str, checkpoint_id: str, why: str) -> None:

@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-from functools import lru_cache
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 from gymnasium import spaces
 
-from rltrain.checkpoint import CheckpointFormatError
 from rltrain.policy import Policy
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.api.openapi import WITH_BODY, errors
+from rltrain_service.api.policy_cache import PolicyCache
 from rltrain_service.db.engine import Database
+from rltrain_service.db.models import Checkpoint
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.envs.gridworld import ACTION_NAMES
 from rltrain_service.errors import Conflict, ValidationFailed
@@ -24,18 +24,19 @@ from rltrain_service.schemas import CheckpointsPublic, PolicyTable, PredictReque
 router = APIRouter(prefix="/jobs/{job_id}", tags=["checkpoints"])
 
 
-@lru_cache(maxsize=64)
-def _policy(checkpoint_id: str, sha256: str, payload: bytes) -> Policy:
-    return Policy.from_bytes(payload)
+def load_policy(request: Request, db: Database, job_id: str, ref: str, owner: str) -> tuple[str, Policy]:
+    """The policy of the checkpoint ``ref`` stands for (the first intact one), from the API's cache when
+    it is there (``policy_cache.py``)."""
+    cache: PolicyCache[Policy] = request.app.state.policy_cache
 
+    def parse(checkpoint: Checkpoint) -> tuple[str, Policy]:
+        def load(_: str) -> tuple[Policy, int]:
+            policy = Policy.from_bytes(store.checkpoint_bytes(db, checkpoint))
+            return policy, policy.nbytes
 
-def load_policy(db: Database, job_id: str, ref: str, owner: str) -> tuple[str, Policy]:
-    checkpoint = store.get_checkpoint(db, job_id, ref, owner)
-    payload = store.checkpoint_bytes(db, checkpoint)
-    try:
-        return checkpoint.id, _policy(checkpoint.id, checkpoint.sha256, payload)
-    except CheckpointFormatError as exc:
-        raise Conflict(f"checkpoint '{checkpoint.id}' cannot be read: {exc}") from None
+        return checkpoint.id, cache.get(checkpoint.id, load)
+
+    return store.first_intact(store.checkpoint_candidates(db, job_id, ref, owner), parse)
 
 
 @router.get("/checkpoints", response_model=CheckpointsPublic, responses=errors(404))
@@ -50,9 +51,10 @@ def list_checkpoints(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> d
                **errors(404, 409)},
 )
 def download_checkpoint(job_id: str, checkpoint_id: str, db: DatabaseDep, principal: PrincipalDep) -> Response:
-    """The checkpoint file (safetensors with JSON metadata); ``checkpoint_id`` may be ``best`` or ``latest``."""
-    checkpoint = store.get_checkpoint(db, job_id, checkpoint_id, principal.user)
-    payload = store.checkpoint_bytes(db, checkpoint)
+    """The checkpoint file (safetensors with JSON metadata); ``checkpoint_id`` may be ``best`` or ``latest``,
+    which fall back to the next intact checkpoint when theirs is corrupt (409 when none is intact)."""
+    checkpoint, payload = store.first_intact(store.checkpoint_candidates(db, job_id, checkpoint_id, principal.user),
+                                             lambda c: (c, store.checkpoint_bytes(db, c)))
     headers = {
         "Content-Disposition": f'attachment; filename="{job_id}-{checkpoint.id}.safetensors"',
         "X-Checkpoint-Id": checkpoint.id,
@@ -82,23 +84,23 @@ def _check_observation(space: spaces.Space, obs: Any, index: int) -> Any:
 
 @router.post("/predict", response_model=PredictResponse, responses={**WITH_BODY, **errors(404, 409)})
 def predict(job_id: str, body: PredictRequest, db: DatabaseDep, settings: SettingsDep,
-            principal: PrincipalDep) -> dict:
+            principal: PrincipalDep, request: Request) -> dict:
     """Greedy actions of a checkpoint's policy for a batch of observations."""
     if len(body.observations) > settings.max_predict_observations:
         raise ValidationFailed.at(["observations"], f"at most {settings.max_predict_observations} per request")
     job = store.get_job(db, job_id, principal.user)
     observation_space, _ = env_spaces(job.env, job.spec["env_kwargs"])
     observations = [_check_observation(observation_space, o, i) for i, o in enumerate(body.observations)]
-    checkpoint_id, policy = load_policy(db, job_id, body.checkpoint, principal.user)
+    checkpoint_id, policy = load_policy(request, db, job_id, body.checkpoint, principal.user)
     return {"actions": policy.act_batch(observations), "checkpoint_id": checkpoint_id}
 
 
 @router.get("/policy", response_model=PolicyTable, responses=errors(404, 409))
-def tabular_policy(job_id: str, db: DatabaseDep, principal: PrincipalDep,
+def tabular_policy(job_id: str, db: DatabaseDep, principal: PrincipalDep, request: Request,
                    checkpoint: Annotated[str, Query(max_length=40)] = "best") -> dict:
     """A tabular agent's Q-table and greedy action per state; GridWorld also as a grid of action names."""
     job = store.get_job(db, job_id, principal.user)
-    checkpoint_id, policy = load_policy(db, job_id, checkpoint, principal.user)
+    checkpoint_id, policy = load_policy(request, db, job_id, checkpoint, principal.user)
     if policy.spec.get("type") != "q_table":
         raise Conflict(f"agent '{job.agent}' is not tabular; use POST /jobs/{job_id}/predict instead")
     table = np.asarray(policy.table)

@@ -6,7 +6,8 @@ listens, and each socket reads at its own pace. After the terminal status event 
 code 1000; so does a socket on a finished job whose events end at or before ``after``, at once.
 
 Close codes that refuse a socket (each with a reason): 4400 a bad query (``after`` not an integer from
-0 to the job's last seq), 4401 no valid key, 4404 no such job (or another user's).
+0 to the job's last seq), 4401 no valid key, 4404 no such job (or another user's). An open socket whose
+key is revoked closes with 4401 within about a second (``key_watch.py``).
 """
 
 from __future__ import annotations
@@ -116,6 +117,14 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
             closed.set()
 
     watcher = asyncio.create_task(watch_for_disconnect())
+    revoked = False
+
+    def on_revoked() -> None:
+        nonlocal revoked
+        revoked = True
+        closed.set()
+
+    unwatch = websocket.app.state.key_watch.watch(principal.key_id, on_revoked) if principal.key_id else None
     feed.join(job_id)
     last = after
 
@@ -135,6 +144,8 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
             hint = feed.hint(job_id)
             events = await page(last)
             for event in events:
+                if closed.is_set():
+                    break
                 await websocket.send_text(event.text)
                 last = event.seq
                 if event.terminal:
@@ -144,8 +155,12 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
                 feed.found_nothing_after(job_id, last, hint)
             if len(events) < PAGE:
                 await feed.wait_past(job_id, last, closed)
+        if revoked:
+            await websocket.close(code=CLOSE_UNAUTHORIZED, reason="the API key was revoked")
     except (WebSocketDisconnect, RuntimeError):
         return
     finally:
         watcher.cancel()
+        if unwatch is not None:
+            unwatch()
         feed.leave(job_id)

@@ -38,22 +38,25 @@ def create_job(
         if existing is not None:
             response.headers["Location"] = f"/api/v1/jobs/{existing.id}"
             response.headers["Idempotent-Replayed"] = "true"
-            return job_public(existing)
-    request.app.state.submission_limiter.check(principal.user)
-    job, created = store.create_job(db, spec, resolve_job(spec, settings), owner=principal.user,
-                                    idempotency_key=idempotency_key,
-                                    max_active=settings.max_active_jobs_per_user)
+            return job_public(existing, settings.stale_after_seconds)
+    with request.app.state.submission_limiter.admit(principal.user) as slot:
+        job, created = store.create_job(db, spec, resolve_job(spec, settings), owner=principal.user,
+                                        idempotency_key=idempotency_key,
+                                        max_active=settings.max_active_jobs_per_user)
+        if not created:
+            slot.give_back()  # a concurrent request with the same key created it
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
     if created:
         request.app.state.on_job_queued()
     else:
         response.headers["Idempotent-Replayed"] = "true"
-    return job_public(job)
+    return job_public(job, settings.stale_after_seconds)
 
 
 @router.get("", response_model=JobsPublic)
 def list_jobs(
     db: DatabaseDep,
+    settings: SettingsDep,
     principal: PrincipalDep,
     status: StatusFilter | None = None,
     agent: Annotated[str | None, Query(max_length=64)] = None,
@@ -64,32 +67,35 @@ def list_jobs(
     """Jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
     jobs, next_cursor = store.list_jobs(db, owner=principal.user, status=status, agent=agent, env=env, limit=limit,
                                         cursor=cursor)
-    return {"data": [job_public(j) for j in jobs], "next_cursor": next_cursor}
+    return {"data": [job_public(j, settings.stale_after_seconds) for j in jobs], "next_cursor": next_cursor}
 
 
 @router.get("/{job_id}", response_model=JobPublic, responses=errors(404))
-def get_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
-    return job_public(store.get_job(db, job_id, principal.user))
+def get_job(job_id: str, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep) -> dict[str, Any]:
+    return job_public(store.get_job(db, job_id, principal.user), settings.stale_after_seconds)
 
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic, responses=errors(404, 409))
-def cancel_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
-    """Cancel a job: a queued or paused one at once, a running one within about a second. A finished one: 409."""
-    return job_public(store.request_cancel(db, job_id, principal.user))
+def cancel_job(job_id: str, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep) -> dict[str, Any]:
+    """Cancel a job: a queued or paused one at once, a running one within about a second (at once when its
+    worker is gone: ``stale_since`` is set). A finished one: 409."""
+    return job_public(store.request_cancel(db, job_id, principal.user, settings.stale_after_seconds),
+                      settings.stale_after_seconds)
 
 
 @router.post("/{job_id}/pause", status_code=202, response_model=JobPublic, responses=errors(404, 409))
-def pause_job(job_id: str, db: DatabaseDep, principal: PrincipalDep) -> dict[str, Any]:
+def pause_job(job_id: str, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep) -> dict[str, Any]:
     """Pause a job: a queued one at once; a running one checkpoints and stops within about a second."""
-    return job_public(store.request_pause(db, job_id, principal.user))
+    return job_public(store.request_pause(db, job_id, principal.user), settings.stale_after_seconds)
 
 
 @router.post("/{job_id}/resume", status_code=202, response_model=JobPublic, responses=errors(404, 409))
-def resume_job(job_id: str, db: DatabaseDep, principal: PrincipalDep, request: Request) -> dict[str, Any]:
+def resume_job(job_id: str, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep,
+               request: Request) -> dict[str, Any]:
     """Put a paused job back in the queue; it continues from its checkpoint."""
     job = store.resume(db, job_id, principal.user)
     request.app.state.on_job_queued()
-    return job_public(job)
+    return job_public(job, settings.stale_after_seconds)
 
 
 @router.get("/{job_id}/metrics", response_model=MetricsPublic, responses=errors(404))
