@@ -24,7 +24,7 @@ POSTGRES_URL = os.environ.get("RLTRAIN_TEST_POSTGRES_URL", "postgresql+psycopg:/
 def _postgres_schema_url() -> Iterator[str]:
     schema = f"t_{secrets.token_hex(6)}"
     try:
-        admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
+        admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT", pool_pre_ping=True)
         with admin.connect() as conn:
             conn.execute(text(f'CREATE SCHEMA "{schema}"'))
     except Exception as exc:  # the server is not there

@@ -152,7 +152,14 @@ def _json(settings: Settings, method: str, path: str, parse: Callable[[Any], T],
 
 
 def health(s: Settings) -> Flow[Health]:
-    return (yield from _json(s, "GET", "/healthz", Health.model_validate))
+    """The server's health, asked once: a 503 (the database unreachable or unwritable) is an answer too."""
+    try:
+        response: httpx.Response = yield Exchange("GET", "/healthz")
+    except httpx.TransportError as exc:
+        raise TransportError(f"GET /healthz: {exc}") from exc
+    if response.status_code not in (200, 503):
+        raise _error(s, response)
+    return Health.model_validate(response.json())
 
 
 def submit(s: Settings, fields: dict[str, Any], idempotency_key: str | None) -> Flow[Job]:

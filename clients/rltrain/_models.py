@@ -149,7 +149,9 @@ class Event(_Model):
 
 
 class Health(_Model):
-    status: str
+    status: str  # ok | unavailable
+    database: str = "ok"  # ok | unreachable | unwritable
+    problem: str | None = None
 
 
 class PolicyTable(_Model):

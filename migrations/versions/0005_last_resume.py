@@ -1,8 +1,11 @@
-"""where a job's latest attempt resumed from: jobs.last_resume
+"""where a job's latest attempt resumed from: jobs.last_resume; the health probe's row
 
-A JSON document written by the attempt that resumes a requeued job (``worker/attempt.py``): its attempt
-number, the checkpoint and timestep it resumed from, how many corrupt checkpoints it skipped, and
-whether it started over from timestep 0. Null for a job that never resumed.
+``jobs.last_resume``: a JSON document written by the attempt that resumes a requeued job
+(``worker/attempt.py``): its attempt number, the checkpoint and timestep it resumed from, how many
+corrupt checkpoints it skipped, and whether it started over from timestep 0. Null for a job that never resumed.
+
+``health_probe``: one row that ``/healthz`` rewrites, so a database that cannot be written (a full
+disk, a read-only file, a lock held from outside) is reported as such (``db/health.py``).
 
 Revision ID: 0005
 Revises: 0004
@@ -23,8 +26,15 @@ depends_on = None
 def upgrade() -> None:
     with op.batch_alter_table("jobs") as batch:
         batch.add_column(sa.Column("last_resume", sa.JSON()))
+    probe = op.create_table(
+        "health_probe",
+        sa.Column("id", sa.Integer(), primary_key=True, autoincrement=False),
+        sa.Column("checked_at", sa.DateTime(timezone=True)),
+    )
+    op.bulk_insert(probe, [{"id": 1, "checked_at": None}])
 
 
 def downgrade() -> None:
+    op.drop_table("health_probe")
     with op.batch_alter_table("jobs") as batch:
         batch.drop_column("last_resume")

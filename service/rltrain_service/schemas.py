@@ -163,4 +163,7 @@ class EnvInfo(BaseModel):
 
 
 class Health(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "unavailable"]
+    database: Literal["ok", "unreachable", "unwritable"] = Field(
+        ..., description="Whether the API can read and write its database (a write is probed).")
+    problem: str | None = Field(None, description="What is wrong, when something is.")

@@ -31,6 +31,11 @@ class Settings(BaseSettings):
         None,
         description="SQLAlchemy URL; default sqlite:///<data_dir>/rltrain.db; postgresql+psycopg://... to scale out.",
     )
+    database_lock_timeout: float = Field(
+        10.0, gt=0, le=600,
+        description="Seconds a SQLite write waits for another process's lock; past it the write counts as a "
+                    "transient fault (workers retry it, the API answers 503 with Retry-After).",
+    )
     host: str = "127.0.0.1"
     port: int = 8000
     workers: int = Field(2, ge=0, le=256, description="Worker processes `rltrain serve` starts.")

@@ -5,11 +5,11 @@ from __future__ import annotations
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
-from fastapi import APIRouter, Depends, FastAPI
+from fastapi import APIRouter, Depends, FastAPI, Response
 
 from rltrain_service import __version__
 from rltrain_service.api.deps import get_principal, reject_unknown_query_parameters
-from rltrain_service.api.errors import BodySizeLimit, install_error_handlers
+from rltrain_service.api.errors import RETRY_AFTER_SECONDS, BodySizeLimit, install_error_handlers
 from rltrain_service.api.event_feed import EventFeed
 from rltrain_service.api.key_watch import KeyWatch
 from rltrain_service.api.openapi import COMMON, install_offline_docs, install_openapi, operation_id
@@ -17,6 +17,7 @@ from rltrain_service.api.policy_cache import PolicyCache
 from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, jobs
 from rltrain_service.db.engine import Database
+from rltrain_service.db.health import check_database
 from rltrain_service.event_signal import listener_for
 from rltrain_service.schemas import Health
 from rltrain_service.settings import Settings, load_plugins
@@ -31,7 +32,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        app.state.db = Database(settings.resolved_database_url())
+        app.state.db = Database(settings.resolved_database_url(), lock_timeout=settings.database_lock_timeout)
         app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
         app.state.key_watch = KeyWatch(app.state.db)
         # Whoever commits a job's events (this process, a local worker, one on another machine) says so
@@ -68,9 +69,15 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     app.include_router(api)
     app.include_router(events.router, prefix=API_PREFIX)
 
-    @app.get("/healthz", response_model=Health, tags=["health"])
-    def healthz() -> dict:
-        return {"status": "ok"}
+    @app.get("/healthz", response_model=Health, tags=["health"],
+             responses={503: {"model": Health, "description": "The database cannot be read or written now."}})
+    def healthz(response: Response) -> dict:
+        """``ok`` when the API can read and write its database; 503 naming the problem when it cannot."""
+        health = check_database(app.state.db)
+        if not health.ok:
+            response.status_code = 503
+            response.headers["Retry-After"] = str(RETRY_AFTER_SECONDS)
+        return {"status": "ok" if health.ok else "unavailable", "database": health.state, "problem": health.problem}
 
     install_openapi(app, settings)
     install_offline_docs(app)

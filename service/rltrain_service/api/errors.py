@@ -10,12 +10,17 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from pydantic_core import to_jsonable_python
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
+from rltrain_service.db.faults import transient_reason
 from rltrain_service.errors import ServiceError, describe_pydantic_errors
 
 log = logging.getLogger("rltrain.api")
+
+#: What a 503 for a transient database fault asks the client to wait (the SDK retries after it).
+RETRY_AFTER_SECONDS = 1
 
 
 def error_response(status: int, code: str, message: str, detail: Any = None,
@@ -48,6 +53,19 @@ def install_error_handlers(app: FastAPI) -> None:
             # Starlette names only the first matching route's methods; a path has a route per method.
             headers["Allow"] = ", ".join(_allowed_methods(request))
         return error_response(exc.status_code, code, str(exc.detail), headers=headers)
+
+    # Registered for these classes (not only Exception), Starlette answers them in its exception middleware
+    # and does not re-raise them, so the client's keep-alive connection stays usable after the error.
+    @app.exception_handler(SQLAlchemyError)
+    @app.exception_handler(OSError)
+    async def _storage_error(request: Request, exc: Exception) -> JSONResponse:
+        reason = transient_reason(exc)
+        if reason is None:
+            log.error("%s %s: storage error", request.method, request.url.path, exc_info=exc)
+            return error_response(500, "internal_error", "internal server error")
+        log.warning("%s %s: %s", request.method, request.url.path, reason)
+        return error_response(503, "database_unavailable", f"{reason}; retry in a moment",
+                              headers={"Retry-After": str(RETRY_AFTER_SECONDS)})
 
     @app.exception_handler(Exception)
     async def _unexpected(_: Request, exc: Exception) -> JSONResponse:

@@ -20,7 +20,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
 
 _READ_OPTION = "rltrain_read_only"
-SQLITE_BUSY_TIMEOUT_MS = 60_000
+#: Seconds a SQLite write waits for another process's write lock before it fails as a transient fault
+#: (workers retry it, the API answers 503): the ``database_lock_timeout`` setting's default.
+DEFAULT_LOCK_TIMEOUT = 10.0
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
 APPENDED_EVENTS = "rltrain.appended_events"
 
@@ -33,7 +35,8 @@ class Database:
     after the commit with ``{job id: last seq}``.
     """
 
-    def __init__(self, url: str, on_commit: Callable[[Mapping[str, int]], None] | None = None):
+    def __init__(self, url: str, on_commit: Callable[[Mapping[str, int]], None] | None = None,
+                 lock_timeout: float = DEFAULT_LOCK_TIMEOUT):
         self.url = url
         parsed = make_url(url)
         self.is_sqlite = parsed.get_backend_name() == "sqlite"
@@ -41,8 +44,8 @@ class Database:
         self.on_commit = on_commit if on_commit is not None else commit_signal_for(url)
         if self.is_sqlite:
             prepare_sqlite_file(url)
-            self.engine: Engine = create_engine(url, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000})
-            _configure_sqlite(self.engine)
+            self.engine: Engine = create_engine(url, connect_args={"timeout": lock_timeout})
+            _configure_sqlite(self.engine, int(lock_timeout * 1000))
         else:
             self.engine = create_engine(url, pool_pre_ping=True)
         self._write = sessionmaker(self.engine, expire_on_commit=False)
@@ -95,14 +98,14 @@ def prepare_sqlite_file(url: str) -> None:
         pass
 
 
-def _configure_sqlite(engine: Engine) -> None:
+def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_connection, _record) -> None:
         # Let SQLAlchemy, not the sqlite3 module, decide where transactions begin.
         dbapi_connection.isolation_level = None
         cursor = dbapi_connection.cursor()
         cursor.execute("PRAGMA journal_mode=WAL")
-        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        cursor.execute(f"PRAGMA busy_timeout={busy_timeout_ms}")
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.close()

@@ -175,6 +175,15 @@ class ApiKey(Base):
     last_used_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
 
 
+class HealthProbe(Base):
+    """One row that ``/healthz`` rewrites: a real write, so a full disk or a read-only database shows."""
+
+    __tablename__ = "health_probe"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    checked_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
 # The models' Core tables, typed (``Model.__table__`` is a FromClause to the type checker): the hot
 # writes (events, checkpoints, the heartbeat) go through these, not through the ORM.
 JOBS = cast(Table, Job.__table__)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
@@ -228,7 +229,7 @@ def _store_checkpoint(session: Session, store: CheckpointStore, job_id: str, new
 
 def finish_job(db: Database, store: CheckpointStore, claim: Claim, status: JobStatus, *,
                error_code: str | None = None, error_message: str | None = None,
-               progress: ProgressUpdate | None = None) -> None:
+               progress: ProgressUpdate | None = None, events_before: Sequence[NewEvent] = ()) -> None:
     """Move the job to a terminal status (or paused, or back to queued), after its last ``progress``,
     with the status event last: one transaction, so followers get the last metrics and the end in one read."""
     with db.write() as session:
@@ -237,7 +238,8 @@ def finish_job(db: Database, store: CheckpointStore, claim: Claim, status: JobSt
             for key, value in _progress_values(progress).items():
                 setattr(job, key, value)
             _write_events(session, store, job.id, progress)
-        change_status(session, job, status, error_code=error_code, error_message=error_message)
+        change_status(session, job, status, error_code=error_code, error_message=error_message,
+                      events_before=events_before)
 
 
 def record_resume(db: Database, claim: Claim, seq: int, message: str, last_resume: dict[str, Any], *,

@@ -13,11 +13,17 @@ import logging
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
+
+from sqlalchemy.exc import SQLAlchemyError
 
 from rltrain_service.agents.trainer import run_training
 from rltrain_service.db.engine import Database
+from rltrain_service.db.faults import is_transient, public_reason, retry_transient
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
+from rltrain_service.jobs.events import NewEvent
 from rltrain_service.jobs.queue import (
     Claim,
     LeaseLost,
@@ -33,6 +39,8 @@ from rltrain_service.worker.hooks import JobHooks
 from rltrain_service.worker.resume import ResumeSearch, latest_resume_point
 
 log = logging.getLogger("rltrain.worker")
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -77,8 +85,11 @@ class Heartbeat(threading.Thread):
             except LeaseLost:
                 self.hooks.request_stop(StopReason.LEASE_LOST)
                 return
-            except Exception:  # a transient database error: try again at the next beat
-                log.exception("heartbeat for %s failed", self.claim.job_id)
+            except Exception as exc:  # a transient database fault: try again at the next beat
+                if is_transient(exc):
+                    log.warning("heartbeat for %s failed: %s", self.claim.job_id, public_reason(exc))
+                else:
+                    log.exception("heartbeat for %s failed", self.claim.job_id)
 
 
 def _record_resume(db: Database, claim: Claim, last_seq: int, search: ResumeSearch) -> None:
@@ -105,24 +116,40 @@ def _record_resume(db: Database, claim: Claim, last_seq: int, search: ResumeSear
 
 def run_attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
                 shutdown: threading.Event) -> Outcome:
-    """Train the claimed job until it ends, stops or loses its lease; record and return the outcome."""
+    """Train the claimed job until it ends, stops or loses its lease; record and return the outcome.
+
+    A transient database fault (db/faults.py) never fails the job: each write is retried for up to a
+    lease, and then the job goes back to the queue, to resume from its newest intact checkpoint once the
+    fault clears (or, when even that write cannot be made, when its lease expires).
+    """
     try:
         return _attempt(db, store, settings, claim, shutdown)
     except LeaseLost:
         return Outcome(claim.job_id, None, StopReason.LEASE_LOST)
+    except Exception as exc:
+        if not is_transient(exc):
+            raise
+        return _hand_back(db, store, settings, claim, shutdown, exc)
+
+
+def _retrying(settings: Settings, what: str, operation: Callable[[], T], stop: threading.Event | None = None) -> T:
+    return retry_transient(operation, what=what, budget_seconds=settings.lease_seconds, stop=stop)
 
 
 def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
              shutdown: threading.Event) -> Outcome:
-    job = load_claimed_job(db, claim)
+    job = _retrying(settings, f"job {claim.job_id}: loading it", lambda: load_claimed_job(db, claim))
     spec = JobSpec.model_validate(job.spec)
-    hooks = JobHooks(db, store, claim, settings.metrics_flush_interval, spec.checkpoint.keep_last, threading.Event())
-    search = latest_resume_point(db, store, job.id)
+    hooks = JobHooks(db, store, claim, settings.metrics_flush_interval, spec.checkpoint.keep_last, threading.Event(),
+                     retry_seconds=settings.lease_seconds)
+    search = _retrying(settings, f"job {claim.job_id}: finding its checkpoint",
+                       lambda: latest_resume_point(db, store, job.id))
     resume = search.point
     if resume is not None:
         hooks.timesteps, hooks.episodes = resume.timesteps, resume.episodes
     if claim.attempt > 1:
-        _record_resume(db, claim, job.last_seq, search)
+        _retrying(settings, f"job {claim.job_id}: recording its resume",
+                  lambda: _record_resume(db, claim, job.last_seq, search))
     beat = Heartbeat(db, claim, settings, hooks, shutdown, job.running_seconds, spec.time_limit_seconds)
     beat.start()
     try:
@@ -134,11 +161,17 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
     except Exception as exc:
         if hooks.stop_reason == StopReason.LEASE_LOST:
             raise LeaseLost(claim.job_id) from exc
-        message = f"{type(exc).__name__}: {exc}"
-        log.error("job %s failed: %s\n%s", claim.job_id, message, traceback.format_exc())
-        finish_job(db, store, claim, JobStatus.FAILED, error_code="training_error", error_message=message,
-                   progress=hooks.take_progress())
-        return Outcome(job.id, JobStatus.FAILED, error_code="training_error")
+        if is_transient(exc):
+            raise
+        # An error of the training itself, or a write the database refuses for good: the job fails,
+        # with a message that holds no SQL, parameters or paths of the service.
+        code = "storage_error" if isinstance(exc, SQLAlchemyError) else "training_error"
+        message = public_reason(exc)
+        log.error("job %s failed (%s): %s\n%s", claim.job_id, code, message, traceback.format_exc())
+        progress = hooks.take_progress()
+        _retrying(settings, f"job {claim.job_id}: recording its failure", lambda: finish_job(
+            db, store, claim, JobStatus.FAILED, error_code=code, error_message=message, progress=progress))
+        return Outcome(job.id, JobStatus.FAILED, error_code=code)
     finally:
         beat.finished.set()
         beat.join()
@@ -153,6 +186,29 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
         error_message = f"training ran past its time limit of {spec.time_limit_seconds} s"
     # The last metrics and progress go into the transaction that ends the job. A shutdown hands the job
     # back to the queue (the trainer saved a checkpoint first), and the next worker resumes from it.
-    finish_job(db, store, claim, status, error_code=error_code, error_message=error_message,
-               progress=hooks.take_progress())
+    progress = hooks.take_progress()
+    _retrying(settings, f"job {claim.job_id}: recording its end", lambda: finish_job(
+        db, store, claim, status, error_code=error_code, error_message=error_message, progress=progress))
     return Outcome(job.id, status, reason, error_code)
+
+
+def _hand_back(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
+               shutdown: threading.Event, fault: Exception) -> Outcome:
+    """Give the job back to the queue after a transient fault outlasted the retries; when that write fails
+    too, leave it to its lease (it shows ``stale_since`` meanwhile, and is requeued when the lease ends)."""
+    reason = public_reason(fault)
+    log.warning("job %s: %s; handing it back to the queue", claim.job_id, reason)
+    note = NewEvent("log", {"level": "warning", "message": f"attempt {claim.attempt} stopped: {reason}; "
+                                                          "the job goes back to the queue"})
+    try:
+        _retrying(settings, f"job {claim.job_id}: handing it back", lambda: finish_job(
+            db, store, claim, JobStatus.QUEUED, events_before=[note]),
+            stop=shutdown)
+    except LeaseLost:
+        return Outcome(claim.job_id, None, StopReason.LEASE_LOST)
+    except Exception as exc:
+        if not is_transient(exc):
+            raise
+        log.warning("job %s: could not hand it back (%s); its lease will", claim.job_id, public_reason(exc))
+        return Outcome(claim.job_id, None, error_code="database_unavailable")
+    return Outcome(claim.job_id, JobStatus.QUEUED, error_code="database_unavailable")

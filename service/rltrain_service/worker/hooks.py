@@ -6,12 +6,14 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from rltrain.checkpoint import write_checkpoint
 from rltrain_service.db.engine import Database
+from rltrain_service.db.faults import retry_transient
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent
 from rltrain_service.jobs.queue import Claim, NewCheckpoint, ProgressUpdate, record_progress, save_checkpoint
@@ -24,8 +26,11 @@ class JobHooks:
     """Buffers metrics and flushes them with the job's progress every ``flush_interval`` seconds."""
 
     def __init__(self, db: Database, store: CheckpointStore, claim: Claim, flush_interval: float, keep_last: int,
-                 stop: threading.Event):
+                 stop: threading.Event, retry_seconds: float = 30.0):
         self.db = db
+        # How long a write is retried through a transient database fault before the attempt gives up
+        # (db/faults.py) and hands the job back to the queue.
+        self.retry_seconds = retry_seconds
         self.store = store
         self.claim = claim
         self.flush_interval = flush_interval
@@ -73,9 +78,14 @@ class JobHooks:
     def checkpoint_before_stop(self) -> bool:
         return self.stop_reason is not None and self.stop_reason.checkpoints_first
 
+    def _write(self, what: str, write: Callable[[], object]) -> None:
+        """One write transaction, retried through transient faults (each try writes the same batch)."""
+        retry_transient(write, what=f"job {self.claim.job_id}: {what}", budget_seconds=self.retry_seconds)
+
     def flush(self) -> None:
         """Write the buffered metrics, a waiting best checkpoint and the job's progress, in one transaction."""
-        record_progress(self.db, self.store, self.claim, self.take_progress())
+        progress = self.take_progress()
+        self._write("writing metrics", lambda: record_progress(self.db, self.store, self.claim, progress))
 
     def take_progress(self) -> ProgressUpdate:
         """What the next write should carry: the buffered events, a waiting best checkpoint and the job's
@@ -109,10 +119,11 @@ class JobHooks:
             self.pending = []
             return
         self._write_best()
-        save_checkpoint(self.db, self.store, self.claim, new(self.pending))
+        checkpoint = new(self.pending)
         self.pending = []
+        self._write(f"saving a {kind} checkpoint", lambda: save_checkpoint(self.db, self.store, self.claim, checkpoint))
 
     def _write_best(self) -> None:
         if self._best is not None:
             best, self._best = self._best, None
-            save_checkpoint(self.db, self.store, self.claim, best)
+            self._write("saving a best checkpoint", lambda: save_checkpoint(self.db, self.store, self.claim, best))

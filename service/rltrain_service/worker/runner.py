@@ -13,6 +13,7 @@ import threading
 from typing import Any
 
 from rltrain_service.db.engine import Database
+from rltrain_service.db.faults import is_transient, public_reason
 from rltrain_service.jobs.checkpoint_store import checkpoint_store
 from rltrain_service.jobs.queue import claim_next_job, requeue_expired_leases
 from rltrain_service.settings import Settings
@@ -28,7 +29,7 @@ class Worker:
                  wakeup: Any = None):
         self.settings = settings
         self.wakeup = wakeup  # an Event-like object set when a job is queued, or None: poll only
-        self.db = Database(settings.resolved_database_url())
+        self.db = Database(settings.resolved_database_url(), lock_timeout=settings.database_lock_timeout)
         self.shutdown = shutdown or threading.Event()
         self.worker_id = name or f"{socket.gethostname()}:{os.getpid()}"
         self.executor: Executor = LocalExecutor(self.db, checkpoint_store(self.db), settings, self.shutdown)
@@ -38,8 +39,11 @@ class Worker:
             while not self.shutdown.is_set():
                 try:
                     busy = self.run_one()
-                except Exception:  # the database went away or stayed locked: wait and try again
-                    log.exception("worker %s: queue poll failed; retrying", self.worker_id)
+                except Exception as exc:  # the database went away or stayed locked: wait and try again
+                    if is_transient(exc):
+                        log.warning("worker %s: queue poll failed (%s); retrying", self.worker_id, public_reason(exc))
+                    else:
+                        log.exception("worker %s: queue poll failed; retrying", self.worker_id)
                     busy = False
                 if not busy:
                     self._wait_for_work()

@@ -1,0 +1,47 @@
+"""Storage faults injected where the database driver meets the disk (mounts are not allowed here): a
+statement fails as the driver fails it when the disk is full, the file system is read-only, or the
+server goes away, so everything above the driver (SQLAlchemy, the service) meets the real exception."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+from sqlalchemy import Engine, event
+
+
+def _driver_error(engine: Engine, kind: str) -> Exception:
+    if engine.dialect.name == "sqlite":
+        message = {"disk_full": "database or disk is full", "read_only": "attempt to write a readonly database",
+                   "blob_too_big": "string or blob too big"}[kind]
+        return (sqlite3.DataError if kind == "blob_too_big" else sqlite3.OperationalError)(message)
+    import psycopg
+
+    return {"disk_full": psycopg.errors.DiskFull("could not extend file: No space left on device"),
+            "read_only": psycopg.errors.ReadOnlySqlTransaction("cannot execute INSERT in a read-only transaction"),
+            "blob_too_big": psycopg.errors.ProgramLimitExceeded("value too large")}[kind]
+
+
+def is_write(statement: str) -> bool:
+    return statement.lstrip().split(None, 1)[0].upper() in ("INSERT", "UPDATE", "DELETE", "PRAGMA")
+
+
+@contextmanager
+def failing_statements(engine: Engine, kind: str = "disk_full",
+                       when: Callable[[str], bool] = is_write) -> Iterator[threading.Event]:
+    """While the yielded event is set (it starts set), every statement ``when`` picks fails with the
+    driver's own ``kind`` error. Clear the event to end the fault."""
+    active = threading.Event()
+    active.set()
+
+    def before(conn, cursor, statement, parameters, context, executemany):
+        if active.is_set() and when(statement):
+            raise _driver_error(engine, kind)
+
+    event.listen(engine, "before_cursor_execute", before)
+    try:
+        yield active
+    finally:
+        event.remove(engine, "before_cursor_execute", before)
