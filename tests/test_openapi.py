@@ -20,9 +20,12 @@ def test_every_error_status_is_documented_with_the_error_body(app):
             errors = {status: r for status, r in responses.items() if not status.startswith("2")}
             if path.startswith(API):
                 assert {"401", "422"} <= set(errors), (method, path)
+            if path.startswith(API):
+                assert "503" in errors, (method, path)
             for status, response in errors.items():
                 ref = response["content"]["application/json"]["schema"]["$ref"]
-                assert ref == "#/components/schemas/ErrorBody", (method, path, status)
+                expected = "Health" if (path, status) == ("/healthz", "503") else "ErrorBody"  # a health answer
+                assert ref == f"#/components/schemas/{expected}", (method, path, status)
     jobs = schema["paths"][f"{API}/jobs"]["post"]["responses"]
     assert {"409", "413", "415", "429"} <= set(jobs)
     assert {"404", "409"} <= set(schema["paths"][f"{API}/jobs/{{job_id}}/cancel"]["post"]["responses"])

@@ -27,6 +27,8 @@ DESCRIPTIONS = {
     415: "The body is not JSON (send `Content-Type: application/json`).",
     422: "The request is well-formed but invalid; `error.detail` lists each offending field (`loc`).",
     429: "Too many submissions or active jobs for this user; retry after `Retry-After` seconds.",
+    503: "The database is unavailable for a moment (locked, restarting, full or read-only); nothing was "
+         "stored; retry after `Retry-After` seconds (the SDK does).",
 }
 
 
@@ -35,8 +37,8 @@ def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {status: {"model": ErrorBody, "description": DESCRIPTIONS[status]} for status in statuses}
 
 
-#: What every /api/v1 operation can answer (auth and parameter validation).
-COMMON = errors(401, 422)
+#: What every /api/v1 operation can answer (auth, parameter validation, a passing database fault).
+COMMON = errors(401, 422, 503)
 #: What an operation with a JSON body can answer as well.
 WITH_BODY = errors(400, 413, 415)
 

@@ -157,9 +157,10 @@ def request_cancel(db: Database, job_id: str, owner: str | None = None,
             raise Conflict(f"job '{job_id}' already {job.status}", detail={"status": job.status})
         gone = stale_after_seconds is not None and stale_since(job, stale_after_seconds) is not None
         if job.status in (JobStatus.QUEUED, JobStatus.PAUSED) or gone:
-            message = (f"cancelled while its worker {job.worker_id} was not heartbeating "
-                       f"(last at {job.heartbeat_at:%H:%M:%S} UTC)")
-            note = [NewEvent("log", {"level": "warning", "message": message})] if gone else []
+            note = []
+            if gone:
+                note = [NewEvent("log", {"level": "warning", "message": f"cancelled while its worker {job.worker_id} "
+                                         f"was not heartbeating (last at {job.heartbeat_at:%H:%M:%S} UTC)"})]
             change_status(session, job, JobStatus.CANCELLED, events_before=note)
         else:
             job.cancel_requested = True
@@ -229,7 +230,8 @@ def first_intact(candidates: list[Checkpoint], read: Callable[[Checkpoint], T]) 
         try:
             return read(checkpoint)
         except (CorruptCheckpoint, CheckpointFormatError) as exc:
-            problems.append(str(exc))
+            problems.append(str(exc) if isinstance(exc, CorruptCheckpoint)
+                            else f"checkpoint '{checkpoint.id}' cannot be read: {exc}")
             if len(candidates) > 1:
                 log.warning("job %s: skipping checkpoint %s, which is corrupt (%s); trying the next one",
                             checkpoint.job_id, checkpoint.id, exc)

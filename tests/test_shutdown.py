@@ -1,0 +1,127 @@
+"""A stop always stops: stalled clients never hold `serve` past its grace period, a second signal stops at
+once, and worker processes never outlive the process that started them (kill -9 included)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from rltrain_service.db.engine import Database
+from tests.serving import REPO, start_server
+from tests.test_chaos import DQN, events, job_row, submit, wait_until
+
+pytestmark = pytest.mark.timeout(180)
+
+
+def children(pid: int) -> list[int]:
+    """The live child processes of ``pid`` (from /proc)."""
+    found = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            found += [int(p) for p in f.read().split()]
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def half_sent_request(port: int) -> socket.socket:
+    """A client that declared a 500-byte body, sent 9 bytes of it, and stalls."""
+    stalled = socket.create_connection(("127.0.0.1", port))
+    stalled.sendall(b"POST /api/v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                    b"Content-Length: 500\r\n\r\n{\"agent\":")
+    return stalled
+
+
+def _running_job(server, db: Database) -> str:
+    job_id = submit(server, total_timesteps=200_000, **DQN)
+    wait_until(lambda: (r := job_row(db, job_id)).status == "running" and r.progress_timesteps > 1500)
+    return job_id
+
+
+def _assert_requeued_with_a_checkpoint(db: Database, job_id: str) -> None:
+    assert job_row(db, job_id).status == "queued"  # handed back, not left to its lease
+    assert any(e.type == "checkpoint" and e.data["kind"] == "periodic" for e in events(db, job_id))
+
+
+def test_a_stalled_client_holds_serve_no_longer_than_its_grace_period(tmp_path):
+    server = start_server(tmp_path, workers=1, RLTRAIN_SHUTDOWN_GRACE_SECONDS="3")
+    db = Database(server.database_url)
+    stalled = half_sent_request(server.port)
+    try:
+        job_id = _running_job(server, db)
+        started = time.monotonic()
+        server.proc.send_signal(signal.SIGTERM)
+        assert server.proc.wait(25) == 0
+        assert time.monotonic() - started < 15
+        _assert_requeued_with_a_checkpoint(db, job_id)
+    finally:
+        stalled.close()
+        db.dispose()
+        server.stop()
+
+
+def test_a_second_signal_stops_serve_at_once_after_the_requeue(tmp_path):
+    server = start_server(tmp_path, workers=1, RLTRAIN_SHUTDOWN_GRACE_SECONDS="120")
+    db = Database(server.database_url)
+    stalled = half_sent_request(server.port)
+    try:
+        job_id = _running_job(server, db)
+        server.proc.send_signal(signal.SIGTERM)
+        time.sleep(1.0)
+        assert server.proc.poll() is None  # draining: the stalled client has 120 s
+        started = time.monotonic()
+        server.proc.send_signal(signal.SIGINT)
+        assert server.proc.wait(20) == 0
+        assert time.monotonic() - started < 10
+        _assert_requeued_with_a_checkpoint(db, job_id)
+    finally:
+        stalled.close()
+        db.dispose()
+        server.stop()
+
+
+def test_kill_9_of_serve_ends_its_workers_within_seconds_and_their_jobs_come_back(tmp_path):
+    server = start_server(tmp_path, workers=2, RLTRAIN_LEASE_SECONDS="2")
+    db = Database(server.database_url)
+    try:
+        job_id = _running_job(server, db)
+        workers = wait_until(lambda: len(w := children(server.proc.pid)) >= 2 and w)
+        os.kill(server.proc.pid, signal.SIGKILL)
+        server.proc.wait(10)
+        wait_until(lambda: not any(alive(w) for w in workers), timeout=10)
+        wait_until(lambda: job_row(db, job_id).status == "queued", timeout=10)
+    finally:
+        db.dispose()
+        server.stop()
+
+
+def test_kill_9_of_rltrain_worker_ends_its_worker_processes(tmp_path):
+    from rltrain_service.db.migrate import upgrade_to_head
+
+    url = f"sqlite:///{tmp_path / 'rltrain.db'}"
+    upgrade_to_head(url)
+    env = {**os.environ, "RLTRAIN_DATABASE_URL": url, "PYTHONPATH": str(REPO), "RLTRAIN_WARM_UP": "false"}
+    supervisor = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "worker", "--concurrency", "2"], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        workers = wait_until(lambda: len(w := children(supervisor.pid)) >= 2 and w, timeout=60)
+        os.kill(supervisor.pid, signal.SIGKILL)
+        supervisor.wait(10)
+        wait_until(lambda: not any(alive(w) for w in workers), timeout=10)
+    finally:
+        try:
+            os.killpg(supervisor.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
