@@ -130,7 +130,7 @@ def test_active_job_and_resource_limits(tmp_path, database_url, db):
     from rltrain_service.settings import Settings
 
     app = create_app(Settings(data_dir=tmp_path, database_url=database_url, max_active_jobs_per_user=2,
-                              max_replay_buffer_bytes=1_000_000, max_network_parameters=50_000,
+                              max_job_memory_bytes=440 * 2**20, max_network_parameters=50_000,
                               max_eval_episodes=5))
     key = create_key(db, "dave")[1]
     with TestClient(app, headers={"Authorization": f"Bearer {key}"}) as dave:

@@ -30,17 +30,17 @@ def refused(spec: dict, settings: Settings | None = None) -> str:
     ("ppo", {"n_envs": 1024, "n_steps": 976}, "hyperparameters.n_steps"),
 ])
 def test_rollouts_of_one_hot_observations_that_would_exhaust_memory_are_refused(agent, hyperparameters, field):
-    message = refused({"agent": agent, "env": "Taxi-v3", "total_timesteps": 1_000_000,
+    message = refused({"agent": agent, "env": "Taxi-v4", "total_timesteps": 1_000_000,
                        "hyperparameters": hyperparameters})
     assert message.startswith(field) and "GiB" in message and "rollout" in message
 
 
 def test_a_replay_buffer_whose_checkpoint_the_database_cannot_store_is_refused():
-    message = refused({"agent": "dqn", "env": "Taxi-v3", "total_timesteps": 2_000_000,
+    message = refused({"agent": "dqn", "env": "Taxi-v4", "total_timesteps": 2_000_000,
                        "hyperparameters": {"buffer_size": 1_000_000}})
     assert message.startswith("hyperparameters.buffer_size")
     small_limit = Settings(max_checkpoint_bytes=10 * 2**20)
-    message = refused({"agent": "dqn", "env": "Taxi-v3", "total_timesteps": 100_000,
+    message = refused({"agent": "dqn", "env": "Taxi-v4", "total_timesteps": 100_000,
                        "hyperparameters": {"buffer_size": 20_000}}, small_limit)
     assert message.startswith("hyperparameters.buffer_size") and "checkpoint" in message
 
@@ -56,14 +56,14 @@ def test_a_checkpoint_every_step_is_refused():
                        "checkpoint": {"every_timesteps": 1, "keep_last": 100}})
     assert message.startswith("checkpoint.every_timesteps")
     message = refused({"agent": "dqn", "env": "CartPole-v1", "total_timesteps": 100_000,
-                       "checkpoint": {"every_seconds": 0.01, "keep_last": 3}})
+                       "checkpoint": {"every_seconds": 0.2, "keep_last": 3}})
     assert message.startswith("checkpoint.every_seconds")
 
 
 @pytest.mark.parametrize("spec", [
     {"agent": "dqn", "env": "CartPole-v1", "total_timesteps": 100_000},
-    {"agent": "dqn", "env": "Taxi-v3", "total_timesteps": 200_000, "hyperparameters": {"buffer_size": 50_000}},
-    {"agent": "ppo", "env": "Taxi-v3", "total_timesteps": 200_000},
+    {"agent": "dqn", "env": "Taxi-v4", "total_timesteps": 200_000, "hyperparameters": {"buffer_size": 50_000}},
+    {"agent": "ppo", "env": "Taxi-v4", "total_timesteps": 200_000},
     {"agent": "a2c", "env": "FrozenLake-v1", "total_timesteps": 200_000},
     {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 100_000,
      "eval": {"every_timesteps": 5000, "episodes": 10}, "checkpoint": {"every_timesteps": 1000, "keep_last": 5}},
@@ -75,7 +75,7 @@ def test_ordinary_configurations_are_still_accepted(spec):
 
 
 def test_the_api_names_the_field_in_a_422(api):
-    reply = api.post(f"{API}/jobs", json={"agent": "a2c", "env": "Taxi-v3", "total_timesteps": 1_000_000,
+    reply = api.post(f"{API}/jobs", json={"agent": "a2c", "env": "Taxi-v4", "total_timesteps": 1_000_000,
                                           "hyperparameters": {"n_envs": 1024, "n_steps": 10_000}})
     assert reply.status_code == 422
     assert reply.json()["error"]["detail"][0]["loc"] == ["hyperparameters", "n_steps"]

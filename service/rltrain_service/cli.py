@@ -73,18 +73,30 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     app = create_app(settings, on_job_queued=pool.job_queued)
     # Events are small JSON messages: compressing each one for each socket cost the API more CPU than the
     # WebSocket handling itself (docs/benchmarks.md), for a few bytes saved on a local network.
+    # A stop drains requests for at most the grace period, then closes what lingers (a stalled client, an
+    # unread download) so that nothing holds the process past a container's or systemd's stop timeout.
     server = _uvicorn_server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
-                                            ws_per_message_deflate=settings.ws_compression))
+                                            ws_per_message_deflate=settings.ws_compression,
+                                            timeout_graceful_shutdown=settings.shutdown_grace_seconds))
+    # Each worker checkpoints its job and hands it back to the queue: started at the first signal,
+    # beside the drain, and waited for before the process exits.
+    stopping = threading.Thread(target=pool.stop, name="stop-workers")
 
     def request_exit(*_: object) -> None:
+        if server.should_exit:  # a second signal: stop serving at once (the requeue still finishes)
+            server.force_exit = True
         server.should_exit = True
+        if not stopping.is_alive() and stopping.ident is None:
+            stopping.start()
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, request_exit)
     try:
         server.run()
     finally:
-        pool.stop()  # each worker checkpoints its job and hands it back to the queue
+        if stopping.ident is None:
+            stopping.start()
+        stopping.join()
 
 
 def _uvicorn_server(config: Any) -> Any:
@@ -110,7 +122,7 @@ def worker(concurrency: int = 1) -> None:
     pool = WorkerPool(settings, concurrency)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda *_: stop.set())  # noqa: B023 - one event for both
     pool.start()
     print(f"rltrain: {concurrency} worker(s) on {shown_url(settings.resolved_database_url())}", flush=True)
     while not stop.wait(0.5):

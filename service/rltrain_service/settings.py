@@ -39,6 +39,10 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = 8000
     workers: int = Field(2, ge=0, le=256, description="Worker processes `rltrain serve` starts.")
+    shutdown_grace_seconds: int = Field(
+        10, ge=0, le=300,
+        description="On SIGTERM, `serve` lets requests finish for at most this long, then closes the connections "
+                    "that linger; a second SIGTERM or SIGINT closes them at once (jobs are requeued either way).")
 
     poll_interval: float = Field(0.5, gt=0, description="Seconds an idle worker waits between queue polls.")
     heartbeat_interval: float = Field(0.5, gt=0, description="Seconds between a worker's heartbeats.")
@@ -71,7 +75,17 @@ class Settings(BaseSettings):
     max_active_jobs_per_user: int = Field(100, ge=1, description="Queued, running and paused jobs per user.")
     max_submissions_per_minute: int = Field(120, ge=1, description="POST /jobs per user per minute (then 429).")
     max_eval_episodes: int = Field(100, ge=1, description="Episodes per evaluation.")
-    max_replay_buffer_bytes: int = Field(4 * 1024**3, ge=1024, description="Estimated replay buffer memory.")
+    max_job_memory_bytes: int = Field(
+        2 * 2**30, ge=2**20,
+        description="Estimated memory of a job's worker process (buffers, rollouts, checkpoint copies and the "
+                    "process's baseline); larger jobs are refused at submission.")
+    job_memory_headroom_bytes: int = Field(
+        1 * 2**30, ge=0,
+        description="Worker processes run each job under a memory limit of its estimate plus this; a job past "
+                    "it fails with memory_limit and the worker carries on.")
+    max_checkpoint_bytes: int = Field(
+        512 * 2**20, ge=2**20,
+        description="Largest checkpoint a job may write (also capped by what the database stores in one value).")
     max_network_parameters: int = Field(20_000_000, ge=1000, description="Estimated parameters per job.")
 
     plugins: list[str] = Field(

@@ -5,6 +5,7 @@ It is how the end-to-end tests make a real worker process meet a failing job.
 
 from __future__ import annotations
 
+import numpy as np
 from pydantic import Field
 
 from rltrain_service.agents.base import TrainingContext
@@ -14,6 +15,7 @@ from rltrain_service.agents.registry import register_agent
 
 class FaultyHyperparameters(QLearningHyperparameters):
     fail_after_steps: int = Field(50, ge=0, description="Raise after this many env steps.")
+    allocate_bytes: int = Field(0, ge=0, description="First allocate (and touch) this many bytes.")
 
 
 @register_agent
@@ -28,4 +30,7 @@ class FaultyAgent(QLearning):
         while ctx.timesteps < self.hp.fail_after_steps:
             env.step(0)
             ctx.step()
+        if self.hp.allocate_bytes:
+            hog = np.ones(self.hp.allocate_bytes, dtype=np.uint8)
+            del hog
         raise ValueError(f"deliberate failure after {ctx.timesteps} steps")

@@ -70,6 +70,24 @@ class TrainingResult:
     stopped: bool
 
 
+#: What a worker process holds before any job (Python, torch, Gymnasium, SQLAlchemy): part of every
+#: job's memory estimate, and of the memory limit its worker runs it under.
+WORKER_BASELINE_BYTES = 400 * 2**20
+#: A checkpoint write holds its tensors, their serialised bytes and the database driver's copy at once.
+CHECKPOINT_COPIES = 3
+
+
+@dataclass(frozen=True)
+class ResourceEstimate:
+    """What a job would need (``Agent.estimate_resources``), checked against the limits at submission."""
+
+    memory_bytes: int  # peak of its worker process: the baseline, buffers, rollouts, checkpoint copies
+    parameters: int  # network parameters, every network
+    checkpoint_bytes: int  # its largest checkpoint
+    memory_field: str = "hidden_sizes"  # the hyperparameter a memory refusal names
+    memory_what: str = "the networks and their checkpoints"  # what takes the memory, in words
+
+
 class Agent(ABC):
     """Base of all agents. Subclasses set the class attributes and implement the abstract methods."""
 
@@ -106,19 +124,28 @@ class Agent(ABC):
         return None
 
     @classmethod
-    def estimate_resources(cls, hp: HyperparameterModel, observation_space: gym.Space,
-                           action_space: gym.Space) -> tuple[int, int]:
-        """(bytes of buffers, network parameters) a job would need, checked against limits before it is
-        accepted. The default counts the MLPs ``hidden_sizes`` describes (actor and critic, or Q and target)."""
+    def estimate_resources(cls, hp: HyperparameterModel, observation_space: gym.Space, action_space: gym.Space,
+                           max_episode_steps: int | None = None) -> ResourceEstimate:
+        """What a job would need, checked against the limits before it is accepted. The default counts the
+        MLPs ``hidden_sizes`` describes (two networks: actor and critic, or Q and target) with their Adam
+        moments, and the copies a checkpoint write makes; agents with buffers or rollouts add them."""
+        parameters = cls.network_parameters(hp, observation_space, action_space)
+        checkpoint = 4 * parameters * 2  # float32 weights of both networks, and Adam's two moments of one
+        return ResourceEstimate(memory_bytes=WORKER_BASELINE_BYTES + CHECKPOINT_COPIES * checkpoint,
+                                parameters=parameters, checkpoint_bytes=checkpoint)
+
+    @classmethod
+    def network_parameters(cls, hp: HyperparameterModel, observation_space: gym.Space,
+                           action_space: gym.Space) -> int:
+        """Parameters of the two MLPs ``hidden_sizes`` describes; 0 for an agent without one."""
         from rltrain_service.agents.common import flat_obs_dim
 
         hidden = list(getattr(hp, "hidden_sizes", []) or [])
         if not hidden:
-            return 0, 0
+            return 0
         n_out = int(np.prod(action_space.shape)) if action_space.shape else int(getattr(action_space, "n", 1))
         widths = [flat_obs_dim(observation_space), *hidden, n_out]
-        per_net = sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))
-        return 0, 2 * per_net
+        return 2 * sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))
 
     @abstractmethod
     def learn(self, ctx: TrainingContext) -> None:

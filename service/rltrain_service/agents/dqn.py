@@ -17,7 +17,13 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from pydantic import Field
 
-from rltrain_service.agents.base import Agent, TrainingContext
+from rltrain_service.agents.base import (
+    CHECKPOINT_COPIES,
+    WORKER_BASELINE_BYTES,
+    Agent,
+    ResourceEstimate,
+    TrainingContext,
+)
 from rltrain_service.agents.common import (
     ExplorationHyperparameters,
     HiddenSizes,
@@ -78,11 +84,15 @@ class DQN(Agent):
     hp: DQNHyperparameters
 
     @classmethod
-    def estimate_resources(cls, hp, observation_space, action_space) -> tuple[int, int]:
-        _, parameters = super().estimate_resources(hp, observation_space, action_space)
-        obs_dim = flat_obs_dim(observation_space)
+    def estimate_resources(cls, hp, observation_space, action_space, max_episode_steps=None) -> ResourceEstimate:
+        networks = super().estimate_resources(hp, observation_space, action_space, max_episode_steps)
+        obs_dim = flat_obs_dim(observation_space)  # a Discrete observation is one-hot: n floats
         per_transition = 2 * obs_dim * 4 + 8 + 4 + 4  # obs and next obs (float32), action, reward, terminated
-        return hp.buffer_size * per_transition, parameters
+        buffer = hp.buffer_size * per_transition
+        checkpoint = networks.checkpoint_bytes + buffer  # a checkpoint holds the filled buffer
+        return ResourceEstimate(memory_bytes=WORKER_BASELINE_BYTES + buffer + CHECKPOINT_COPIES * checkpoint,
+                                parameters=networks.parameters, checkpoint_bytes=checkpoint,
+                                memory_field="buffer_size", memory_what="the replay buffer and its checkpoints")
 
     def __init__(self, observation_space, action_space, hyperparameters, seed):
         super().__init__(observation_space, action_space, hyperparameters, seed)

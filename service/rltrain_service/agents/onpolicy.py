@@ -22,7 +22,13 @@ from torch import nn
 from torch.distributions import Categorical, Normal
 
 from rltrain_service.agents import backprop
-from rltrain_service.agents.base import Agent, TrainingContext
+from rltrain_service.agents.base import (
+    CHECKPOINT_COPIES,
+    WORKER_BASELINE_BYTES,
+    Agent,
+    ResourceEstimate,
+    TrainingContext,
+)
 from rltrain_service.agents.common import (
     HiddenSizes,
     Hyperparameters,
@@ -183,6 +189,33 @@ class ActorCriticAgent(Agent):
     observation_spaces = ("Box", "Discrete")
     action_spaces = ("Discrete", "Box")
     hp: ActorCriticHyperparameters
+
+    #: The hyperparameter that sets how many samples a rollout holds (what a memory refusal names).
+    rollout_field = "n_steps"
+
+    @classmethod
+    def rollout_samples(cls, hp: Any, max_episode_steps: int | None) -> int:
+        """Samples one update holds: ``n_envs`` x ``n_steps`` (REINFORCE: whole episodes)."""
+        return int(hp.n_envs * hp.n_steps)
+
+    @classmethod
+    def forward_samples(cls, hp: Any, max_episode_steps: int | None) -> int:
+        """Samples one forward and backward pass takes at once (PPO: a minibatch; else the rollout)."""
+        return cls.rollout_samples(hp, max_episode_steps)
+
+    @classmethod
+    def estimate_resources(cls, hp, observation_space, action_space, max_episode_steps=None) -> ResourceEstimate:
+        networks = super().estimate_resources(hp, observation_space, action_space, max_episode_steps)
+        obs_dim = flat_obs_dim(observation_space)  # a Discrete observation is one-hot: n floats
+        # Per sample: the encoded observation (float32), the action, log-prob, value, reward, end and
+        # valid flags, advantage and return.
+        rollout = cls.rollout_samples(hp, max_episode_steps) * (4 * obs_dim + 40)
+        # Activations of both networks, kept for the backward pass, and their gradients.
+        activations = cls.forward_samples(hp, max_episode_steps) * 2 * sum(hp.hidden_sizes) * 4 * 3
+        memory = WORKER_BASELINE_BYTES + rollout + activations + CHECKPOINT_COPIES * networks.checkpoint_bytes
+        return ResourceEstimate(memory_bytes=memory, parameters=networks.parameters,
+                                checkpoint_bytes=networks.checkpoint_bytes, memory_field=cls.rollout_field,
+                                memory_what="the rollout and the activations of one update")
 
     def __init__(self, observation_space, action_space, hyperparameters, seed):
         super().__init__(observation_space, action_space, hyperparameters, seed)

@@ -14,7 +14,7 @@ early stop of the epochs once the approximate KL passes ``target_kl``.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import torch
 from gymnasium import spaces
@@ -68,6 +68,10 @@ class PPO(ActorCriticAgent):
                            "batch_size": 256, "ent_coef": 0.0},
     }
     hp: PPOHyperparameters
+
+    @classmethod
+    def forward_samples(cls, hp: Any, max_episode_steps: int | None) -> int:
+        return int(min(hp.batch_size, cls.rollout_samples(hp, max_episode_steps)))
 
     @classmethod
     def check_hyperparameters(cls, hp: HyperparameterModel, observation_space: spaces.Space) -> None:

@@ -12,6 +12,8 @@ baseline): G at a truncated step is r + gamma * V(s_final).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 from pydantic import Field
@@ -39,6 +41,13 @@ class Reinforce(ActorCriticAgent):
     paper = "https://doi.org/10.1007/BF00992696"
     Hyperparameters = ReinforceHyperparameters
     hp: ReinforceHyperparameters
+    rollout_field = "n_envs"
+
+    @classmethod
+    def rollout_samples(cls, hp: Any, max_episode_steps: int | None) -> int:
+        """One whole episode per sub-env, up to the env's and the agent's step caps."""
+        longest = hp.max_episode_steps if max_episode_steps is None else min(hp.max_episode_steps, max_episode_steps)
+        return int(hp.n_envs * longest)
 
     def _play_episodes(self, envs, ctx: TrainingContext, seed: int | None):
         """One episode per sub-env; returns stacked (observations, actions, rewards, mask) over time."""

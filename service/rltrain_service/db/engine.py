@@ -83,6 +83,24 @@ class Database:
             close()
 
 
+#: PostgreSQL's largest bytea value.
+POSTGRES_MAX_BLOB_BYTES = 2**30 - 1
+
+
+def max_blob_bytes(url: str) -> int:
+    """The largest checkpoint the database can store in one value: SQLite's length limit as built
+    (1,000,000,000 bytes by default), or PostgreSQL's 1 GiB."""
+    if make_url(url).get_backend_name() != "sqlite":
+        return POSTGRES_MAX_BLOB_BYTES
+    import sqlite3
+
+    connection = sqlite3.connect(":memory:")
+    try:
+        return int(connection.getlimit(sqlite3.SQLITE_LIMIT_LENGTH))
+    finally:
+        connection.close()
+
+
 def prepare_sqlite_file(url: str) -> None:
     """Create a SQLite database's folder (0700) and empty file (0600) before SQLite would, with the default
     umask, make them readable by every local user; SQLite gives the -wal and -shm files the database

@@ -13,9 +13,10 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from rltrain_service.agents.base import Agent
+from rltrain_service.agents.base import WORKER_BASELINE_BYTES, Agent, ResourceEstimate
 from rltrain_service.agents.common import Hyperparameters
 from rltrain_service.agents.registry import UnknownAgent, get_agent_class
+from rltrain_service.db.engine import max_blob_bytes
 from rltrain_service.envs.catalog import UnknownEnvironment, env_spaces, get_env_entry
 from rltrain_service.errors import ValidationFailed, describe_pydantic_errors
 from rltrain_service.settings import Settings
@@ -45,6 +46,69 @@ def resolve_hyperparameters(cls: type[Agent], env_id: str, given: dict[str, Any]
     return hp
 
 
+#: An evaluation may take at most this many times the env steps trained between evaluations (counting
+#: each evaluation episode at the env's step limit).
+MAX_EVAL_COST_RATIO = 10
+#: Periodic checkpoints may write at most this much per env step trained, and per second of training.
+MAX_CHECKPOINT_BYTES_PER_STEP = 64 * 2**10
+MAX_CHECKPOINT_BYTES_PER_SECOND = 16 * 2**20
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:,.2f} GiB" if n >= 2**30 else f"{n / 2**20:,.0f} MiB"
+
+
+def _check_resources(spec: JobCreate, estimate: ResourceEstimate, settings: Settings,
+                     max_episode_steps: int | None) -> None:
+    """Refuse what would exhaust the worker's memory, never fit in the database, or spend more on
+    evaluations and checkpoints than on training; each refusal names the field to change."""
+    if estimate.parameters > settings.max_network_parameters:
+        raise ValidationFailed.at(["hyperparameters", "hidden_sizes"],
+                                  f"the networks would have about {estimate.parameters:,} parameters; the limit is "
+                                  f"{settings.max_network_parameters:,}")
+    if estimate.memory_bytes > settings.max_job_memory_bytes:
+        raise ValidationFailed.at(["hyperparameters", estimate.memory_field],
+                                  f"{estimate.memory_what} would need about {_gib(estimate.memory_bytes)} in the "
+                                  f"worker (its {_gib(WORKER_BASELINE_BYTES)} baseline included); the limit is "
+                                  f"{_gib(settings.max_job_memory_bytes)} (max_job_memory_bytes)")
+    checkpoint_limit = min(settings.max_checkpoint_bytes, max_blob_bytes(settings.resolved_database_url()))
+    if estimate.checkpoint_bytes > checkpoint_limit:
+        field = "buffer_size" if estimate.memory_field == "buffer_size" else "hidden_sizes"
+        raise ValidationFailed.at(["hyperparameters", field],
+                                  f"a checkpoint would be about {_gib(estimate.checkpoint_bytes)}; the database takes "
+                                  f"at most {_gib(checkpoint_limit)} per checkpoint")
+    if spec.eval.every_timesteps is not None and max_episode_steps:
+        worst = spec.eval.episodes * max_episode_steps
+        if worst > MAX_EVAL_COST_RATIO * spec.eval.every_timesteps:
+            least = -(-worst // MAX_EVAL_COST_RATIO)
+            raise ValidationFailed.at(["eval", "every_timesteps"],
+                                      f"an evaluation of {spec.eval.episodes} episodes may take {worst:,} steps, more "
+                                      f"than {MAX_EVAL_COST_RATIO}x the {spec.eval.every_timesteps:,} trained between "
+                                      f"evaluations; evaluate every {least:,} steps or more, or fewer episodes")
+    every_steps, every_seconds = spec.checkpoint.every_timesteps, spec.checkpoint.every_seconds
+    if every_steps is not None and estimate.checkpoint_bytes > MAX_CHECKPOINT_BYTES_PER_STEP * every_steps:
+        least = -(-estimate.checkpoint_bytes // MAX_CHECKPOINT_BYTES_PER_STEP)
+        raise ValidationFailed.at(["checkpoint", "every_timesteps"],
+                                  f"a checkpoint of about {_gib(estimate.checkpoint_bytes)} every {every_steps:,} "
+                                  f"steps "
+                                  f"writes more than {MAX_CHECKPOINT_BYTES_PER_STEP // 1024} KiB per step; "
+                                  f"checkpoint every {least:,} steps or more")
+    if every_seconds is not None and estimate.checkpoint_bytes > MAX_CHECKPOINT_BYTES_PER_SECOND * every_seconds:
+        seconds = estimate.checkpoint_bytes / MAX_CHECKPOINT_BYTES_PER_SECOND
+        raise ValidationFailed.at(["checkpoint", "every_seconds"],
+                                  f"a checkpoint of about {_gib(estimate.checkpoint_bytes)} every {every_seconds} s "
+                                  f"writes more than {MAX_CHECKPOINT_BYTES_PER_SECOND // 2**20} MiB per second; "
+                                  f"checkpoint every {seconds:.1f} s or more")
+
+
+def estimate_job(spec: JobSpec) -> ResourceEstimate:
+    """The resources a resolved job needs (what submission checked, and its worker's memory limit)."""
+    cls = get_agent_class(spec.agent)
+    observation_space, action_space = env_spaces(spec.env, spec.env_kwargs)
+    hp = cls.Hyperparameters.model_validate(spec.hyperparameters)
+    return cls.estimate_resources(hp, observation_space, action_space, spec.env_kwargs.get("max_episode_steps"))
+
+
 def resolve_job(spec: JobCreate, settings: Settings) -> JobSpec:
     """Check a JobCreate against catalogues and limits; return the spec to store, or raise ValidationFailed."""
     try:
@@ -65,15 +129,9 @@ def resolve_job(spec: JobCreate, settings: Settings) -> JobSpec:
         raise ValidationFailed.at(["agent"], f"{reason} ({spec.env} has {type(observation_space).__name__} "
                                              f"observations and {type(action_space).__name__} actions)")
     hyperparameters = resolve_hyperparameters(cls, spec.env, spec.hyperparameters, observation_space)
-    memory, parameters = cls.estimate_resources(hyperparameters, observation_space, action_space)
-    if memory > settings.max_replay_buffer_bytes:
-        raise ValidationFailed.at(["hyperparameters", "buffer_size"],
-                                  f"the replay buffer would need about {memory / 2**20:,.0f} MiB; the limit is "
-                                  f"{settings.max_replay_buffer_bytes / 2**20:,.0f} MiB")
-    if parameters > settings.max_network_parameters:
-        raise ValidationFailed.at(["hyperparameters", "hidden_sizes"],
-                                  f"the networks would have about {parameters:,} parameters; the limit is "
-                                  f"{settings.max_network_parameters:,}")
+    max_episode_steps = env_kwargs.get("max_episode_steps")
+    estimate = cls.estimate_resources(hyperparameters, observation_space, action_space, max_episode_steps)
+    _check_resources(spec, estimate, settings, max_episode_steps)
     if spec.eval.episodes > settings.max_eval_episodes:
         raise ValidationFailed.at(["eval", "episodes"], f"at most {settings.max_eval_episodes}")
 

@@ -19,6 +19,7 @@ from typing import TypeVar
 
 from sqlalchemy.exc import SQLAlchemyError
 
+from rltrain_service.agents.base import WORKER_BASELINE_BYTES
 from rltrain_service.agents.trainer import run_training
 from rltrain_service.db.engine import Database
 from rltrain_service.db.faults import is_transient, public_reason, retry_transient
@@ -32,10 +33,12 @@ from rltrain_service.jobs.queue import (
     load_claimed_job,
     record_resume,
 )
+from rltrain_service.jobs.resolve import estimate_job
 from rltrain_service.jobs.status import JobStatus, StopReason
 from rltrain_service.settings import Settings
 from rltrain_service.spec import JobSpec
 from rltrain_service.worker.hooks import JobHooks
+from rltrain_service.worker.memory import is_out_of_memory, memory_limit
 from rltrain_service.worker.resume import ResumeSearch, latest_resume_point
 
 log = logging.getLogger("rltrain.worker")
@@ -115,15 +118,16 @@ def _record_resume(db: Database, claim: Claim, last_seq: int, search: ResumeSear
 
 
 def run_attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
-                shutdown: threading.Event) -> Outcome:
+                shutdown: threading.Event, limit_memory: bool = False) -> Outcome:
     """Train the claimed job until it ends, stops or loses its lease; record and return the outcome.
 
     A transient database fault (db/faults.py) never fails the job: each write is retried for up to a
     lease, and then the job goes back to the queue, to resume from its newest intact checkpoint once the
-    fault clears (or, when even that write cannot be made, when its lease expires).
+    fault clears (or, when even that write cannot be made, when its lease expires). With ``limit_memory``
+    (a worker process), training runs under the job's memory limit (worker/memory.py).
     """
     try:
-        return _attempt(db, store, settings, claim, shutdown)
+        return _attempt(db, store, settings, claim, shutdown, limit_memory)
     except LeaseLost:
         return Outcome(claim.job_id, None, StopReason.LEASE_LOST)
     except Exception as exc:
@@ -137,7 +141,7 @@ def _retrying(settings: Settings, what: str, operation: Callable[[], T], stop: t
 
 
 def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
-             shutdown: threading.Event) -> Outcome:
+             shutdown: threading.Event, limit_memory: bool) -> Outcome:
     job = _retrying(settings, f"job {claim.job_id}: loading it", lambda: load_claimed_job(db, claim))
     spec = JobSpec.model_validate(job.spec)
     hooks = JobHooks(db, store, claim, settings.metrics_flush_interval, spec.checkpoint.keep_last, threading.Event(),
@@ -152,8 +156,13 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
                   lambda: _record_resume(db, claim, job.last_seq, search))
     beat = Heartbeat(db, claim, settings, hooks, shutdown, job.running_seconds, spec.time_limit_seconds)
     beat.start()
+    extra = None
+    if limit_memory:
+        extra = max(estimate_job(spec).memory_bytes - WORKER_BASELINE_BYTES, 0) + settings.job_memory_headroom_bytes
+    limit: int | None = None
     try:
-        result = run_training(spec, hooks, (resume.tensors, resume.metadata) if resume is not None else None)
+        with memory_limit(extra) as limit:
+            result = run_training(spec, hooks, (resume.tensors, resume.metadata) if resume is not None else None)
         hooks.result.update(solved=result.solved, mean_return_last_100=result.mean_return_last_100)
         hooks.timesteps, hooks.episodes = result.timesteps, result.episodes
     except LeaseLost:
@@ -167,6 +176,11 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
         # with a message that holds no SQL, parameters or paths of the service.
         code = "storage_error" if isinstance(exc, SQLAlchemyError) else "training_error"
         message = public_reason(exc)
+        if is_out_of_memory(exc):
+            code = "memory_limit"
+            within = f" of {limit / 2**30:.2f} GiB mapped" if limit is not None else ""
+            message = (f"the job ran out of memory: it went past its worker's memory limit{within} (its estimate "
+                       f"plus job_memory_headroom_bytes); use a smaller buffer, rollout or networks")
         log.error("job %s failed (%s): %s\n%s", claim.job_id, code, message, traceback.format_exc())
         progress = hooks.take_progress()
         _retrying(settings, f"job {claim.job_id}: recording its failure", lambda: finish_job(

@@ -34,13 +34,16 @@ class Executor(Protocol):
 
 class LocalExecutor:
     """Trains in this process, on the calling thread; ``shutdown`` makes a running attempt checkpoint and
-    hand its job back to the queue."""
+    hand its job back to the queue. ``limit_memory``: run each job under its memory limit (only in a
+    worker process of its own: the limit is the whole process's)."""
 
-    def __init__(self, db: Database, store: CheckpointStore, settings: Settings, shutdown: threading.Event):
+    def __init__(self, db: Database, store: CheckpointStore, settings: Settings, shutdown: threading.Event,
+                 limit_memory: bool = False):
         self.db, self.store, self.settings, self.shutdown = db, store, settings, shutdown
+        self.limit_memory = limit_memory
 
     def run(self, claim: Claim) -> Outcome:
-        return run_attempt(self.db, self.store, self.settings, claim, self.shutdown)
+        return run_attempt(self.db, self.store, self.settings, claim, self.shutdown, self.limit_memory)
 
     def close(self) -> None:
         pass

@@ -20,7 +20,34 @@ from rltrain_service.settings import Settings, load_plugins
 log = logging.getLogger("rltrain.workers")
 
 
-def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = None) -> None:
+#: How often a worker checks that the process that started it is still there.
+PARENT_CHECK_SECONDS = 0.5
+#: A worker whose parent died stops as on SIGTERM (checkpoint, requeue); if that takes longer, it exits anyway.
+ORPHAN_EXIT_SECONDS = 20.0
+
+
+def watch_parent(parent_pid: int, shutdown: threading.Event, wakeup: Any) -> None:
+    """Stop this worker when the process that started it is gone (``kill -9`` of ``serve`` or of
+    ``rltrain worker``): no worker runs on unsupervised, claiming jobs. Its job is checkpointed and
+    handed back as on SIGTERM; should that hang, the process exits after ``ORPHAN_EXIT_SECONDS`` and the
+    job comes back through its lease."""
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_CHECK_SECONDS)
+        log.warning("the process that started this worker (%d) is gone; stopping", parent_pid)
+        shutdown.set()
+        if wakeup is not None:
+            wakeup.set()
+        time.sleep(ORPHAN_EXIT_SECONDS)
+        log.error("still running %.0f s after its parent died; exiting", ORPHAN_EXIT_SECONDS)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="watch-parent", daemon=True).start()
+
+
+def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = None,
+                        parent_pid: int | None = None) -> None:
     """Entry point of one worker process. ``wakeup`` (a multiprocessing Event) is set when a job is
     queued, so an idle worker claims it at once instead of at its next poll. (Its commits tell the API
     by the database's own signal, event_signal.py.)"""
@@ -51,6 +78,8 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, request_shutdown)
+    if parent_pid is not None:
+        watch_parent(parent_pid, shutdown, wakeup)
     if settings.warm_up:
         warm_up()
     # Everything alive now (torch, Gymnasium, SQLAlchemy, the warm-up's leftovers) lives as long as the
@@ -59,7 +88,7 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     # under Worker.run_one than under run_training until this (docs/benchmarks.md).
     gc.collect()
     gc.freeze()
-    Worker(settings, shutdown, wakeup=wakeup).run()
+    Worker(settings, shutdown, wakeup=wakeup, limit_memory=True).run()
 
 
 class WorkerPool:
@@ -78,7 +107,7 @@ class WorkerPool:
     def _spawn(self) -> mp.process.BaseProcess:
         self._started += 1
         name = f"worker-{self._started}"
-        args = (self.settings.model_dump(mode="json"), name, self.wakeup)
+        args = (self.settings.model_dump(mode="json"), name, self.wakeup, os.getpid())
         process = self._ctx.Process(target=worker_process_main, args=args, name=name)
         process.start()
         return process

@@ -26,13 +26,14 @@ class Worker:
     """Runs jobs one after another until ``shutdown`` is set."""
 
     def __init__(self, settings: Settings, shutdown: threading.Event | None = None, name: str | None = None,
-                 wakeup: Any = None):
+                 wakeup: Any = None, limit_memory: bool = False):
         self.settings = settings
         self.wakeup = wakeup  # an Event-like object set when a job is queued, or None: poll only
         self.db = Database(settings.resolved_database_url(), lock_timeout=settings.database_lock_timeout)
         self.shutdown = shutdown or threading.Event()
         self.worker_id = name or f"{socket.gethostname()}:{os.getpid()}"
-        self.executor: Executor = LocalExecutor(self.db, checkpoint_store(self.db), settings, self.shutdown)
+        self.executor: Executor = LocalExecutor(self.db, checkpoint_store(self.db), settings, self.shutdown,
+                                                limit_memory=limit_memory)
 
     def run(self) -> None:
         try:
