@@ -300,3 +300,26 @@ def test_the_readmes_pause_resume_cancel_lines_work_when_followed_literally(serv
     assert len(answers) == 3 and len({a.get("id") for a in answers} - {None}) == 1, answers
     assert all(a["error"] is None for a in answers), answers
     assert answers[-1]["status"] in ("running", "cancelled")  # a running job's cancel lands within a second
+
+
+def test_leaving_events_early_returns_within_a_second_sync_and_async(server, client):
+    """A busy job's stream (a finished job with thousands of stored events replays as fast as the server
+    sends), left after the first event: the SDK must not wait out its close handshake."""
+    job = client.wait(client.submit(agent="q_learning", env="GridWorld-v0", total_episodes=3000, seed=4).id,
+                      timeout=120)
+    for _ in range(3):
+        started = time.monotonic()
+        for _event in client.events(job.id):
+            break
+        assert time.monotonic() - started < 1.0
+
+    async def leave_async() -> float:
+        async with AsyncClient(server["url"], api_key=OPERATOR_KEY) as c:
+            started = time.monotonic()
+            stream = c.events(job.id)
+            async for _event in stream:
+                break
+            await stream.aclose()
+            return time.monotonic() - started
+
+    assert asyncio.run(leave_async()) < 1.0

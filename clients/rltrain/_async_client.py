@@ -152,7 +152,8 @@ class AsyncClient:
         while True:
             url = _core.events_url(self.settings, job_id, after, include_superseded)
             try:
-                async with connect(url, additional_headers=headers, open_timeout=10) as ws:
+                async with connect(url, additional_headers=headers, open_timeout=10,
+                                   close_timeout=_core.CLOSE_TIMEOUT) as ws:
                     failures = 0
                     async for message in ws:
                         event = Event.model_validate_json(message)

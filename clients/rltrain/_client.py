@@ -163,7 +163,7 @@ class Client:
         while True:
             url = _core.events_url(self.settings, job_id, after, include_superseded)
             try:
-                with connect(url, additional_headers=headers, open_timeout=10) as ws:
+                with connect(url, additional_headers=headers, open_timeout=10, close_timeout=_core.CLOSE_TIMEOUT) as ws:
                     failures = 0
                     for message in ws:
                         event = Event.model_validate_json(message)

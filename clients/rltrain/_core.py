@@ -292,5 +292,11 @@ def handshake_error(status_code: int, body: bytes | bytearray | None) -> RLTrain
     return error_for(status_code, parsed)
 
 
+#: Seconds a closing event socket waits for the server's close frame. Leaving a stream early (a ``break``,
+#: an exception) closes it while the server may still be sending a backlog the client no longer reads;
+#: past this the connection is dropped instead of waiting out the handshake.
+CLOSE_TIMEOUT = 0.5
+
+
 def reconnect_delay(failures: int) -> float:
     return min(0.2 * 2**failures, 5.0)
