@@ -62,11 +62,11 @@ class RunningService:
 
 
 @contextmanager
-def running_service(workers: int = 1) -> Iterator[RunningService]:
+def running_service(workers: int = 1, extra_env: dict[str, str] | None = None) -> Iterator[RunningService]:
     """``rltrain serve`` on a fresh SQLite file and a free port, with its worker warm."""
     data_dir = tempfile.mkdtemp(prefix="rltrain-bench-")
     port = _free_port()
-    env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_API_KEY": KEY}
+    env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_API_KEY": KEY, **(extra_env or {})}
     env.pop("RLTRAIN_DATABASE_URL", None)
     proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers",
                              str(workers)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

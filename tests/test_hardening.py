@@ -3,6 +3,7 @@ checkpoints, and jobs whose worker is gone."""
 
 from __future__ import annotations
 
+import os
 import stat
 import threading
 import time
@@ -327,3 +328,42 @@ def _store_fake_checkpoints(db: Database, job_id: str, count: int) -> None:
         metadata = checkpoint_metadata(spec, policy_spec, i, i, "final", None)
         save_checkpoint(db, checkpoint_store(db), claim, NewCheckpoint(
             "final", i, i, None, write_checkpoint(tensors, metadata), 100))
+
+
+# --- secrets ----------------------------------------------------------------------------------------
+
+POSTGRES_ONLY = pytest.mark.parametrize("database_url", [pytest.param("postgres", marks=pytest.mark.postgres)],
+                                        indirect=True)
+
+
+@POSTGRES_ONLY
+@pytest.mark.parametrize("command", [["worker", "--concurrency", "1"], ["serve", "--workers", "0", "--port", "0"]])
+def test_the_database_password_never_appears_in_the_banner_or_the_log(database_url, tmp_path, command):
+    import subprocess
+    import sys
+
+    from sqlalchemy.engine import make_url
+
+    from tests.serving import REPO
+
+    password = "s3cret-Pa55word"
+    url = make_url(database_url).set(password=password).render_as_string(hide_password=False)
+    env = {**os.environ, "RLTRAIN_DATABASE_URL": url, "PYTHONPATH": str(REPO), "RLTRAIN_WARM_UP": "false",
+           "RLTRAIN_DATA_DIR": str(tmp_path)}
+    proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", *command], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if "rltrain:" in line and ("worker(s)" in line or "API on" in line):
+                break
+        else:
+            raise AssertionError("no banner:\n" + "".join(lines))
+        assert "***" in lines[-1]
+    finally:
+        proc.terminate()
+        rest = proc.communicate(timeout=30)[0]
+    assert password not in "".join(lines) + rest

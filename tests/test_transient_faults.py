@@ -240,3 +240,57 @@ def test_a_storage_fault_is_a_503_the_connection_survives_and_the_sdk_retries(tm
             with Client(f"http://127.0.0.1:{running.port}", api_key=key, max_retries=10) as client:
                 job = client.submit(**gridworld_spec())  # answered 503 until the fault clears, then created
             assert job.status == "queued"
+
+
+@POSTGRES_ONLY
+def test_clients_see_only_503s_while_postgres_backends_are_terminated_and_every_job_is_created_once(
+        tmp_path, database_url, db):
+    """As a restart or a failover does to the API's connections: every SDK submission (with retries and
+    idempotency keys) lands exactly once; nothing is answered 500."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from rltrain import Client
+    from rltrain_service.api.app import create_app
+    from rltrain_service.settings import Settings
+
+    app = create_app(Settings(data_dir=tmp_path, database_url=database_url, max_active_jobs_per_user=1000,
+                              max_submissions_per_minute=1000))
+    key = create_key(db, "hal")[1]
+    statuses: list[int] = []
+
+    @app.middleware("http")
+    async def record(request, call_next):
+        response = await call_next(request)
+        statuses.append(response.status_code)
+        return response
+
+    with _ServerThread(app) as running:
+        url = f"http://127.0.0.1:{running.port}"
+        stop = threading.Event()
+
+        def terminate_backends() -> int:
+            killer = create_engine(database_url, isolation_level="AUTOCOMMIT")
+            killed = 0
+            with killer.connect() as conn:
+                while not stop.wait(0.2):
+                    killed += sum(conn.execute(text(
+                        "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                        "WHERE datname = current_database() AND pid <> pg_backend_pid()")).scalars())
+            killer.dispose()
+            return killed
+
+        def submit_five(i: int) -> list[str]:
+            with Client(url, api_key=key, max_retries=20) as client:
+                return [client.submit(**gridworld_spec(seed=i * 10 + j)).id for j in range(5)]
+
+        with ThreadPoolExecutor(1) as killer_pool:
+            killed = killer_pool.submit(terminate_backends)
+            with ThreadPoolExecutor(6) as users:
+                ids = [job_id for batch in users.map(submit_five, range(6)) for job_id in batch]
+            stop.set()
+            assert killed.result() > 0
+    assert len(set(ids)) == 30
+    with db.read() as session:
+        stored = session.scalars(select(Job.id).where(Job.owner == "hal")).all()
+    assert sorted(stored) == sorted(ids)  # each created exactly once
+    assert 500 not in statuses and set(statuses) <= {200, 201, 503}, Counter(statuses)

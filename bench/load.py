@@ -1,0 +1,128 @@
+"""API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50]``.
+
+One ``rltrain serve`` with 2 workers on a fresh SQLite file. Idle: one client, nothing training, GET
+/jobs/{id} and POST /jobs one after another. Loaded: both workers training a long PPO job, ``--sockets``
+WebSockets following those jobs, and ``--clients`` clients submitting ``--jobs`` jobs between them,
+each reading its job back after every submission. Prints p50 / p95 / p99 per request kind and phase,
+measured in this process (the clients share its one event loop, as light on the 2 cores as a client
+can be).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import time
+
+import httpx
+from websockets.asyncio.client import connect
+
+from bench.common import machine
+from bench.service import AUTH, running_service
+
+LONG_JOB = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 5_000_000, "seed": 0,
+            "eval": {"every_timesteps": 20_000, "episodes": 5}}
+SMALL_JOB = {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 20, "seed": 0}
+
+
+def percentiles(samples: list[float]) -> dict[str, float]:
+    ordered = sorted(samples)
+
+    def at(q: float) -> float:
+        return ordered[min(len(ordered) - 1, int(q * len(ordered)))] * 1000
+
+    return {"n": len(ordered), "p50": at(0.50), "p95": at(0.95), "p99": at(0.99),
+            "mean": statistics.fmean(ordered) * 1000}
+
+
+async def timed(samples: list[float], request) -> httpx.Response:
+    started = time.perf_counter()
+    response = await request
+    samples.append(time.perf_counter() - started)
+    response.raise_for_status()
+    return response
+
+
+async def idle(client: httpx.AsyncClient, n: int) -> dict[str, list[float]]:
+    gets: list[float] = []
+    posts: list[float] = []
+    job_id = (await client.post("/api/v1/jobs", json=SMALL_JOB)).json()["id"]
+    for _ in range(n):
+        await timed(gets, client.get(f"/api/v1/jobs/{job_id}"))
+    for _ in range(max(n // 4, 10)):
+        await timed(posts, client.post("/api/v1/jobs", json=SMALL_JOB))
+        await asyncio.sleep(0.05)  # one user's pace, and the tiny jobs drain between submissions
+    return {"GET /jobs/{id}": gets, "POST /jobs": posts}
+
+
+async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int,
+                 sockets: int) -> dict[str, list[float]]:
+    long_ids = [(await client.post("/api/v1/jobs", json={**LONG_JOB, "seed": i})).json()["id"] for i in range(2)]
+    deadline = time.monotonic() + 60
+    while not all((await client.get(f"/api/v1/jobs/{j}")).json()["status"] == "running" for j in long_ids):
+        assert time.monotonic() < deadline, "the long jobs did not start"
+        await asyncio.sleep(0.2)
+    stop = asyncio.Event()
+    received = [0]
+
+    async def follow(job_id: str) -> None:
+        async with connect(f"{ws_url}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH,
+                           close_timeout=0.5) as ws:
+            while not stop.is_set():
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.5)
+                    received[0] += 1
+                except TimeoutError:
+                    pass
+
+    followers = [asyncio.create_task(follow(long_ids[i % 2])) for i in range(sockets)]
+    await asyncio.sleep(3.0)  # the sockets have replayed and follow live
+    gets: list[float] = []
+    posts: list[float] = []
+    per_client = jobs // clients
+
+    async def user() -> None:
+        for _ in range(per_client):
+            job_id = (await timed(posts, client.post("/api/v1/jobs", json=SMALL_JOB))).json()["id"]
+            for _ in range(3):
+                await timed(gets, client.get(f"/api/v1/jobs/{job_id}"))
+
+    await asyncio.gather(*(user() for _ in range(clients)))
+    stop.set()
+    await asyncio.gather(*followers)
+    for job_id in long_ids:
+        await client.post(f"/api/v1/jobs/{job_id}/cancel")
+    print(f"(the {sockets} sockets received {received[0]:,} events meanwhile)")
+    return {"GET /jobs/{id}": gets, "POST /jobs": posts}
+
+
+async def measure(url: str, args: argparse.Namespace) -> dict[str, dict[str, list[float]]]:
+    limits = httpx.Limits(max_connections=args.clients + 5)
+    async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=60, limits=limits) as client:
+        return {"idle": await idle(client, 200),
+                "loaded": await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--clients", type=int, default=20)
+    parser.add_argument("--jobs", type=int, default=200)
+    parser.add_argument("--sockets", type=int, default=50)
+    args = parser.parse_args()
+    env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000"}
+    with running_service(workers=2, extra_env=env) as service:
+        results = asyncio.run(measure(service.url, args))
+    print(f"API latency, ms, on {machine()}: 1 client idle; then {args.clients} clients submitting {args.jobs} jobs "
+          f"(each read back 3 times), {args.sockets} sockets following, 2 workers training")
+    print("| phase | request | n | p50 | p95 | p99 | mean |")
+    print("|---|---|---|---|---|---|---|")
+    for phase, kinds in results.items():
+        for kind, samples in kinds.items():
+            p = percentiles(samples)
+            print(f"| {phase} | {kind} | {p['n']} | {p['p50']:.1f} | {p['p95']:.1f} | {p['p99']:.1f} "
+                  f"| {p['mean']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
