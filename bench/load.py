@@ -19,7 +19,7 @@ import httpx
 from websockets.asyncio.client import connect
 
 from bench.common import machine
-from bench.service import AUTH, running_service
+from bench.service import AUTH, _cpu_seconds, running_service
 
 LONG_JOB = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 5_000_000, "seed": 0,
             "eval": {"every_timesteps": 20_000, "episodes": 5}}
@@ -36,11 +36,17 @@ def percentiles(samples: list[float]) -> dict[str, float]:
             "mean": statistics.fmean(ordered) * 1000}
 
 
+SERVER_SIDE: dict[int, list[float]] = {}  # id(samples) -> the server's own time of each (Server-Timing)
+
+
 async def timed(samples: list[float], request) -> httpx.Response:
     started = time.perf_counter()
     response = await request
     samples.append(time.perf_counter() - started)
     response.raise_for_status()
+    timing = response.headers.get("server-timing", "")
+    if "dur=" in timing:
+        SERVER_SIDE.setdefault(id(samples), []).append(float(timing.split("dur=")[1]) / 1000)
     return response
 
 
@@ -60,8 +66,11 @@ async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int
                  sockets: int) -> dict[str, list[float]]:
     long_ids = [(await client.post("/api/v1/jobs", json={**LONG_JOB, "seed": i})).json()["id"] for i in range(2)]
     deadline = time.monotonic() + 60
-    while not all((await client.get(f"/api/v1/jobs/{j}")).json()["status"] == "running" for j in long_ids):
-        assert time.monotonic() < deadline, "the long jobs did not start"
+    while True:
+        statuses = [(await client.get(f"/api/v1/jobs/{j}")).json()["status"] for j in long_ids]
+        if statuses == ["running", "running"]:
+            break
+        assert time.monotonic() < deadline, f"the long jobs did not start: {statuses}"
         await asyncio.sleep(0.2)
     stop = asyncio.Event()
     received = [0]
@@ -97,11 +106,18 @@ async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int
     return {"GET /jobs/{id}": gets, "POST /jobs": posts}
 
 
-async def measure(url: str, args: argparse.Namespace) -> dict[str, dict[str, list[float]]]:
+async def measure(url: str, args: argparse.Namespace, pids: dict[str, list[int]]) -> dict[str, dict[str, list[float]]]:
     limits = httpx.Limits(max_connections=args.clients + 5)
     async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=60, limits=limits) as client:
-        return {"idle": await idle(client, 200),
-                "loaded": await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets)}
+        quiet = await idle(client, 200)
+        before = {name: sum(_cpu_seconds(p) for p in group) for name, group in pids.items()}
+        own, wall = time.process_time(), time.perf_counter()
+        busy = await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets)
+        wall = time.perf_counter() - wall
+        used = {name: sum(_cpu_seconds(p) for p in group) - before[name] for name, group in pids.items()}
+        used["clients (this process)"] = time.process_time() - own
+        print(f"loaded phase: {wall:.1f} s; CPU seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in used.items()))
+        return {"idle": quiet, "loaded": busy}
 
 
 def main() -> None:
@@ -112,16 +128,18 @@ def main() -> None:
     args = parser.parse_args()
     env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000"}
     with running_service(workers=2, extra_env=env) as service:
-        results = asyncio.run(measure(service.url, args))
+        pids = {"api": [service.api_pid], "workers": service.worker_pids}
+        results = asyncio.run(measure(service.url, args, pids))
     print(f"API latency, ms, on {machine()}: 1 client idle; then {args.clients} clients submitting {args.jobs} jobs "
           f"(each read back 3 times), {args.sockets} sockets following, 2 workers training")
-    print("| phase | request | n | p50 | p95 | p99 | mean |")
-    print("|---|---|---|---|---|---|---|")
+    print("| phase | request | n | p50 | p95 | p99 | mean | server p50 | server p99 |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for phase, kinds in results.items():
         for kind, samples in kinds.items():
             p = percentiles(samples)
+            server = percentiles(SERVER_SIDE.get(id(samples), [0.0]))
             print(f"| {phase} | {kind} | {p['n']} | {p['p50']:.1f} | {p['p95']:.1f} | {p['p99']:.1f} "
-                  f"| {p['mean']:.1f} |")
+                  f"| {p['mean']:.1f} | {server['p50']:.1f} | {server['p99']:.1f} |")
 
 
 if __name__ == "__main__":

@@ -125,3 +125,25 @@ def test_kill_9_of_rltrain_worker_ends_its_worker_processes(tmp_path):
             os.killpg(supervisor.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+def test_worker_processes_run_below_the_apis_cpu_priority(tmp_path):
+    server = start_server(tmp_path, workers=2)
+    try:
+        workers = wait_until(lambda: len(w := [p for p in children(server.proc.pid) if _is_worker(p)]) == 2 and w)
+
+        def nice(pid: int) -> int:
+            with open(f"/proc/{pid}/stat") as f:
+                return int(f.read().rsplit(")", 1)[1].split()[16])
+
+        wait_until(lambda: [nice(w) for w in workers] == [10, 10], timeout=60)  # set as each starts up
+        assert nice(server.proc.pid) == 0
+    finally:
+        server.stop()
+
+
+def _is_worker(pid: int) -> bool:
+    """A worker process (multiprocessing's spawn entry point), not its resource tracker."""
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+        command = f.read()
+    return b"spawn_main" in command and b"resource_tracker" not in command

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing as mp
+import time
 
 import pytest
 from sqlalchemy import inspect, select, text
@@ -273,3 +274,42 @@ def test_migration_0004_moves_a_stored_job_into_one_spec_and_its_checkpoint_byte
         assert read_verified(checkpoint_store(new), "ckpt_old", hashlib.sha256(b"hello").hexdigest()) == b"hello"
     finally:
         new.dispose()
+
+
+def test_the_polling_write_lock_takes_the_same_lock_as_plain_begin_immediate(tmp_path):
+    """``take_write_lock`` (the fast path) against ``BEGIN IMMEDIATE`` under the busy timeout (the plain
+    version): both wait for another writer and get the lock once it is released; both fail with the
+    same error when it is held past the timeout; and a lock either holds keeps the other out."""
+    import sqlite3
+    import threading
+
+    from sqlalchemy.exc import OperationalError
+
+    from rltrain_service.db.engine import take_write_lock
+
+    path = tmp_path / "locks.db"
+    sqlite3.connect(path).execute("PRAGMA journal_mode=WAL").close()
+
+    def plain(raw, timeout: float) -> None:
+        raw.execute(f"PRAGMA busy_timeout={int(timeout * 1000)}")
+        try:
+            raw.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            raise OperationalError("BEGIN IMMEDIATE", None, exc) from exc
+
+    for take in (plain, take_write_lock):
+        holder = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+        waiter = sqlite3.connect(path, isolation_level=None)
+        holder.execute("BEGIN IMMEDIATE")
+        with pytest.raises(OperationalError, match="database is locked"):
+            take(waiter, 0.2)
+        threading.Timer(0.3, lambda h=holder: h.execute("ROLLBACK")).start()
+        started = time.monotonic()
+        take(waiter, 5.0)  # waits for the release, then holds the lock
+        assert 0.2 < time.monotonic() - started < 2.0
+        other = sqlite3.connect(path, isolation_level=None)
+        with pytest.raises(OperationalError):
+            take_write_lock(other, 0.1)
+        waiter.execute("ROLLBACK")
+        for c in (holder, waiter, other):
+            c.close()

@@ -1,8 +1,11 @@
-"""where a job's latest attempt resumed from: jobs.last_resume; the health probe's row
+"""where a job's latest attempt resumed from; an index for the active-job count; the health probe's row
 
 ``jobs.last_resume``: a JSON document written by the attempt that resumes a requeued job
 (``worker/attempt.py``): its attempt number, the checkpoint and timestep it resumed from, how many
 corrupt checkpoints it skipped, and whether it started over from timestep 0. Null for a job that never resumed.
+
+``ix_jobs_owner_status``: the per-user active-job count that every submission runs reads the user's
+queued, running and paused jobs only, not every job the user ever had.
 
 ``health_probe``: one row that ``/healthz`` rewrites, so a database that cannot be written (a full
 disk, a read-only file, a lock held from outside) is reported as such (``db/health.py``).
@@ -26,6 +29,7 @@ depends_on = None
 def upgrade() -> None:
     with op.batch_alter_table("jobs") as batch:
         batch.add_column(sa.Column("last_resume", sa.JSON()))
+    op.create_index("ix_jobs_owner_status", "jobs", ["owner", "status"])
     probe = op.create_table(
         "health_probe",
         sa.Column("id", sa.Integer(), primary_key=True, autoincrement=False),
@@ -36,5 +40,6 @@ def upgrade() -> None:
 
 def downgrade() -> None:
     op.drop_table("health_probe")
+    op.drop_index("ix_jobs_owner_status", table_name="jobs")
     with op.batch_alter_table("jobs") as batch:
         batch.drop_column("last_resume")

@@ -58,6 +58,10 @@ class Settings(BaseSettings):
         False, description="Offer permessage-deflate on event WebSockets (costs the API CPU per message per socket).",
     )
     torch_threads: int = Field(1, ge=1, le=256, description="Torch intra-op threads per worker process.")
+    worker_nice: int = Field(
+        10, ge=0, le=19,
+        description="How much lower than the API worker processes run (Unix nice): training yields the CPU to "
+                    "requests, and takes what they leave.")
     warm_up: bool = Field(True, description="Workers train each agent briefly at start, so first jobs run at speed.")
 
     max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest request body accepted.")

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, FastAPI, Response
 
 from rltrain_service import __version__
 from rltrain_service.api.deps import get_principal, reject_unknown_query_parameters
-from rltrain_service.api.errors import RETRY_AFTER_SECONDS, BodySizeLimit, install_error_handlers
+from rltrain_service.api.errors import RETRY_AFTER_SECONDS, BodySizeLimit, ServerTiming, install_error_handlers
 from rltrain_service.api.event_feed import EventFeed
 from rltrain_service.api.key_watch import KeyWatch
 from rltrain_service.api.openapi import COMMON, install_offline_docs, install_openapi, operation_id
@@ -82,4 +82,5 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     install_openapi(app, settings)
     install_offline_docs(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(ServerTiming)
     return app

@@ -8,13 +8,18 @@ which under WAL never blocks a writer.
 
 from __future__ import annotations
 
+import functools
 import os
+import sqlite3
+import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
@@ -87,6 +92,7 @@ class Database:
 POSTGRES_MAX_BLOB_BYTES = 2**30 - 1
 
 
+@functools.lru_cache(maxsize=8)
 def max_blob_bytes(url: str) -> int:
     """The largest checkpoint the database can store in one value: SQLite's length limit as built
     (1,000,000,000 bytes by default), or PostgreSQL's 1 GiB."""
@@ -133,4 +139,31 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
         if connection.get_execution_options().get(_READ_OPTION):
             connection.exec_driver_sql("BEGIN")
         else:
-            connection.exec_driver_sql("BEGIN IMMEDIATE")
+            take_write_lock(connection.connection.driver_connection, busy_timeout_ms / 1000)
+
+
+def take_write_lock(raw: Any, timeout: float) -> None:
+    """``BEGIN IMMEDIATE`` on a sqlite3 connection, waiting up to ``timeout`` seconds for another writer.
+
+    SQLite's own busy handler (what ``busy_timeout`` installs) sleeps 1, 2, 5, 10, ... then 100 ms between
+    tries, so a lock held a few milliseconds could cost a waiting request 100 ms or more, and under load
+    that was the tail of POST /jobs (docs/benchmarks.md). Here the wait polls every 0.5 to 2 ms, with the
+    busy handler off meanwhile. ``raw.execute("BEGIN IMMEDIATE")`` under the busy timeout is the plain
+    version: the same lock and the same error when it times out (tests/test_storage.py holds them equal).
+    """
+    deadline = time.monotonic() + timeout
+    delay = 0.0005
+    raw.execute("PRAGMA busy_timeout=0")
+    try:
+        while True:
+            try:
+                raw.execute("BEGIN IMMEDIATE")
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc).lower() or time.monotonic() + delay > deadline:
+                    raise OperationalError("BEGIN IMMEDIATE", None, exc) from exc
+            time.sleep(delay)
+            delay = min(delay * 1.5, 0.002)
+    finally:
+        raw.execute(f"PRAGMA busy_timeout={int(timeout * 1000)}")
+

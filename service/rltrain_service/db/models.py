@@ -106,6 +106,7 @@ class Job(Base):
     __table_args__ = (
         Index("ix_jobs_queue", "status", "priority", "pk"),
         Index("ix_jobs_owner", "owner", "pk"),
+        Index("ix_jobs_owner_status", "owner", "status"),
         Index("uq_jobs_owner_idempotency_key", "owner", "idempotency_key", unique=True),
     )
 

@@ -63,6 +63,11 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
 
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
     settings = Settings(**settings_data)
+    if settings.worker_nice and hasattr(os, "nice"):
+        # Training takes every cycle it is given; the API beside it must answer in milliseconds. Below the
+        # API's priority, workers still get every cycle the API leaves (docs/benchmarks.md: under load,
+        # GET p99 498 -> ... ms on 2 cores).
+        os.nice(settings.worker_nice)
     torch.set_num_threads(settings.torch_threads)
     load_plugins(settings)
     shutdown = threading.Event()
