@@ -147,3 +147,35 @@ def _is_worker(pid: int) -> bool:
     with open(f"/proc/{pid}/cmdline", "rb") as f:
         command = f.read()
     return b"spawn_main" in command and b"resource_tracker" not in command
+
+
+def test_an_unread_checkpoint_download_holds_serve_no_longer_than_its_grace_period(tmp_path):
+    import hashlib
+
+    from rltrain_service.db.models import Checkpoint, utcnow
+    from rltrain_service.jobs.checkpoint_store import checkpoint_store
+    from tests.serving import OPERATOR_KEY
+
+    server = start_server(tmp_path, workers=0, RLTRAIN_SHUTDOWN_GRACE_SECONDS="3")
+    db = Database(server.database_url)
+    try:
+        job_id = submit(server, agent="q_learning", env="GridWorld-v0", total_episodes=5, seed=0)
+        payload = os.urandom(64 * 2**20)  # far more than the socket buffers hold
+        with db.write() as session:
+            session.add(Checkpoint(id="ckpt_big", job_id=job_id, kind="final", timestep=1, episode=1,
+                                   eval_return=None, sha256=hashlib.sha256(payload).hexdigest(),
+                                   size_bytes=len(payload), created_at=utcnow()))
+            checkpoint_store(db).put(session, "ckpt_big", payload)
+        reader = socket.create_connection(("127.0.0.1", server.port))
+        reader.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        reader.sendall(f"GET /api/v1/jobs/{job_id}/checkpoints/ckpt_big/download HTTP/1.1\r\nHost: x\r\n"
+                       f"Authorization: Bearer {OPERATOR_KEY}\r\n\r\n".encode())
+        time.sleep(2.0)  # the response is under way; the client reads none of it
+        started = time.monotonic()
+        server.proc.send_signal(signal.SIGTERM)
+        assert server.proc.wait(25) == 0
+        assert time.monotonic() - started < 15
+        reader.close()
+    finally:
+        db.dispose()
+        server.stop()
