@@ -14,6 +14,7 @@ import threading
 import time
 from collections import Counter
 
+import httpx
 import pytest
 import uvicorn
 from fastapi.testclient import TestClient
@@ -294,3 +295,89 @@ def test_clients_see_only_503s_while_postgres_backends_are_terminated_and_every_
         stored = session.scalars(select(Job.id).where(Job.owner == "hal")).all()
     assert sorted(stored) == sorted(ids)  # each created exactly once
     assert 500 not in statuses and set(statuses) <= {200, 201, 503}, Counter(statuses)
+
+
+def _restart_postgres() -> float:
+    """Restart this machine's PostgreSQL server (as a deploy or a failover does); seconds it took."""
+    import glob
+    import os
+    import shutil
+    import subprocess
+
+    if shutil.which("pg_ctlcluster") is None or os.geteuid() != 0:
+        if os.environ.get("CI"):
+            raise AssertionError("CI must be able to restart the local PostgreSQL (pg_ctlcluster, as root)")
+        pytest.skip("this machine cannot restart its PostgreSQL server")
+    version = os.path.basename(sorted(glob.glob("/etc/postgresql/*"))[-1])
+    started = time.monotonic()
+    try:
+        subprocess.run(["pg_ctlcluster", "--skip-systemctl-redirect", version, "main", "restart", "-m", "fast"],
+                       check=True, timeout=60, capture_output=True)
+    finally:  # whatever happened, leave the server running for the tests after this one
+        subprocess.run(["pg_ctlcluster", "--skip-systemctl-redirect", version, "main", "start"],
+                       timeout=60, capture_output=True)
+    return time.monotonic() - started
+
+
+@POSTGRES_ONLY
+@pytest.mark.timeout(240)
+def test_a_postgres_restart_under_load_loses_nothing_and_the_service_recovers_by_itself(
+        settings, tmp_path, database_url, db):
+    """A real restart of the PostgreSQL server while a worker trains and clients submit and read: clients
+    get 503s (never a 500) and their submissions land once each, the API is healthy again within 10 s
+    without being touched, and the running job ends succeeded with one run's history."""
+    from rltrain import Client
+    from rltrain_service.api.app import create_app
+
+    app = create_app(settings.model_copy(update={"max_active_jobs_per_user": 1000,
+                                                 "max_submissions_per_minute": 1000}))
+    key = create_key(db, "ivy")[1]
+    statuses: list[int] = []
+
+    @app.middleware("http")
+    async def record(request, call_next):
+        response = await call_next(request)
+        statuses.append(response.status_code)
+        return response
+
+    job = add_job(db, owner="ivy", **LONG_JOB)
+    running = _Running(settings, db, job.id)
+    _wait_for_progress(db, job.id, 1000)
+    with _ServerThread(app) as server:
+        url = f"http://127.0.0.1:{server.port}"
+        stop = threading.Event()
+        submitted: list[str] = []
+        failures: list[BaseException] = []
+
+        def user() -> None:
+            try:
+                with Client(url, api_key=key, max_retries=30, timeout=10) as client:
+                    while not stop.is_set():
+                        submitted.append(client.submit(**gridworld_spec(seed=len(submitted))).id)
+                        client.get(job.id)
+            except BaseException as exc:  # noqa: BLE001 - reported below
+                failures.append(exc)
+
+        users = [threading.Thread(target=user) for _ in range(3)]
+        for thread in users:
+            thread.start()
+        time.sleep(1.0)
+        took = _restart_postgres()
+        restarted = time.monotonic()
+        with httpx.Client(base_url=url, timeout=5) as probe:
+            while probe.get("/healthz").status_code != 200:
+                assert time.monotonic() - restarted < 10, "the API did not recover within 10 s"
+                time.sleep(0.1)
+        time.sleep(1.0)
+        stop.set()
+        for thread in users:
+            thread.join(60)
+    finished = running.finish()
+    assert not failures, failures
+    assert took < 30
+    assert 500 not in statuses and 503 in statuses, Counter(statuses)
+    with db.read() as session:
+        stored = session.scalars(select(Job.id).where(Job.owner == "ivy", Job.id != job.id)).all()
+    assert sorted(stored) == sorted(submitted)  # each submission created exactly one job
+    assert finished.status == "succeeded", (finished.error_code, finished.error_message)
+    _assert_history_reads_as_one_run(db, job.id)
