@@ -45,3 +45,29 @@ def failing_statements(engine: Engine, kind: str = "disk_full",
         yield active
     finally:
         event.remove(engine, "before_cursor_execute", before)
+
+
+@contextmanager
+def lost_commit_answers(engine: Engine, every: int) -> Iterator[list[int]]:
+    """Every ``every``-th commit lands, and then fails as if the connection dropped before the answer
+    came back (the driver's own error): the writer cannot tell it landed. Yields the count of lost answers."""
+    lost = [0]
+    commits = [0]
+    original = engine.dialect.do_commit
+
+    def do_commit(dbapi_connection):
+        original(dbapi_connection)
+        commits[0] += 1
+        if commits[0] % every == 0:
+            lost[0] += 1
+            if engine.dialect.name == "sqlite":
+                raise sqlite3.OperationalError("disk I/O error")
+            import psycopg
+
+            raise psycopg.OperationalError("server closed the connection unexpectedly")
+
+    engine.dialect.do_commit = do_commit  # type: ignore[method-assign]
+    try:
+        yield lost
+    finally:
+        engine.dialect.do_commit = original  # type: ignore[method-assign]

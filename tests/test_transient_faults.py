@@ -381,3 +381,25 @@ def test_a_postgres_restart_under_load_loses_nothing_and_the_service_recovers_by
     assert sorted(stored) == sorted(submitted)  # each submission created exactly one job
     assert finished.status == "succeeded", (finished.error_code, finished.error_message)
     _assert_history_reads_as_one_run(db, job.id)
+
+
+def test_a_write_whose_commit_answer_was_lost_is_not_made_twice(settings, db):
+    """The connection drops as a write commits (it landed; the worker cannot know): the retry finds the
+    write's id on the job and writes nothing again, so no metric, checkpoint or status event is doubled."""
+    from tests.faults import lost_commit_answers
+
+    job = add_job(db, **LONG_JOB)
+    running = _Running(settings, db, job.id)
+    _wait_for_progress(db, job.id, 200)  # claimed: from here on the worker writes metrics and checkpoints
+    with lost_commit_answers(running.worker.db.engine, every=3) as lost:
+        finished = running.finish()
+    assert lost[0] >= 3
+    assert finished.status == "succeeded", (finished.error_code, finished.error_message)
+    _assert_history_reads_as_one_run(db, job.id)
+    with db.read() as session:
+        kinds = [e.data["kind"] for e in session.scalars(select(Event).where(
+            Event.job_id == job.id, Event.type == "checkpoint"))]
+        statuses = [e.data["status"] for e in session.scalars(select(Event).where(
+            Event.job_id == job.id, Event.type == "status"))]
+    assert kinds.count("final") == 1
+    assert statuses == ["queued", "running", "succeeded"]

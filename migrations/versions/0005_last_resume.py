@@ -1,8 +1,12 @@
-"""where a job's latest attempt resumed from; an index for the active-job count; the health probe's row
+"""where a job's latest attempt resumed from; a worker's last write id; an index for the active-job count;
+the health probe's row
 
 ``jobs.last_resume``: a JSON document written by the attempt that resumes a requeued job
 (``worker/attempt.py``): its attempt number, the checkpoint and timestep it resumed from, how many
 corrupt checkpoints it skipped, and whether it started over from timestep 0. Null for a job that never resumed.
+
+``jobs.last_write_id``: the id of a worker's last write to the job, so that a write retried after a
+commit whose answer was lost (a connection dropped as it committed) is not made twice.
 
 ``ix_jobs_owner_status``: the per-user active-job count that every submission runs reads the user's
 queued, running and paused jobs only, not every job the user ever had.
@@ -29,6 +33,7 @@ depends_on = None
 def upgrade() -> None:
     with op.batch_alter_table("jobs") as batch:
         batch.add_column(sa.Column("last_resume", sa.JSON()))
+        batch.add_column(sa.Column("last_write_id", sa.String(32)))
     op.create_index("ix_jobs_owner_status", "jobs", ["owner", "status"])
     probe = op.create_table(
         "health_probe",
@@ -42,4 +47,5 @@ def downgrade() -> None:
     op.drop_table("health_probe")
     op.drop_index("ix_jobs_owner_status", table_name="jobs")
     with op.batch_alter_table("jobs") as batch:
+        batch.drop_column("last_write_id")
         batch.drop_column("last_resume")

@@ -100,6 +100,9 @@ class Job(Base):
     running_seconds: Mapped[float] = mapped_column(Float, default=0.0)
     idempotency_key: Mapped[str | None] = mapped_column(String(200))
     request_fingerprint: Mapped[str | None] = mapped_column(String(64))
+    # The id of the worker's last write to the job (jobs/queue.new_write_id): a retried write that
+    # already landed finds it here.
+    last_write_id: Mapped[str | None] = mapped_column(String(32))
     # Where the latest attempt resumed from (worker/attempt.py); None for a job that never resumed.
     last_resume: Mapped[dict[str, Any] | None] = mapped_column(JSON)
 

@@ -25,6 +25,13 @@ from rltrain_service.jobs.status import JobStatus, change_status
 from rltrain_service.jobs.views import checkpoint_public
 
 
+def new_write_id() -> str:
+    """The id of one logical write of a worker (a metrics batch, a checkpoint, the end of an attempt),
+    stored in ``jobs.last_write_id`` by the transaction that makes it. A retry after a commit whose
+    answer was lost (the connection dropped as it committed) finds its id there and writes nothing again."""
+    return secrets.token_hex(8)
+
+
 class LeaseLost(Exception):
     """The job is no longer this worker's: it was released, re-claimed, or deleted."""
 
@@ -156,6 +163,7 @@ class NewCheckpoint:
     payload: bytes
     keep_last: int
     pending: list[NewEvent] = field(default_factory=list)
+    write_id: str = field(default_factory=lambda: new_write_id())
 
 
 @dataclass(frozen=True)
@@ -169,15 +177,25 @@ class ProgressUpdate:
     steps_per_second: float | None = None
     result: dict[str, Any] = field(default_factory=dict)
     checkpoint: NewCheckpoint | None = None
+    write_id: str = field(default_factory=lambda: new_write_id())
 
 
 def record_progress(db: Database, store: CheckpointStore, claim: Claim, progress: ProgressUpdate) -> None:
-    """Write a batch of events and the job's progress in one transaction."""
+    """Write a batch of events and the job's progress in one transaction (once, however often retried)."""
     with db.write() as session:
         # The progress UPDATE is also the lease check, and comes first: on PostgreSQL it locks the row.
-        if session.execute(_update_held(claim).values(**_progress_values(progress))).rowcount != 1:  # type: ignore[attr-defined]
+        update_ = (_update_held(claim).where(Job.last_write_id.is_distinct_from(progress.write_id))
+                   .values(**_progress_values(progress), last_write_id=progress.write_id))
+        if session.execute(update_).rowcount != 1:  # type: ignore[attr-defined]
+            if _already_written(session, claim, progress.write_id):
+                return
             raise LeaseLost(claim.job_id)
         _write_events(session, store, claim.job_id, progress)
+
+
+def _already_written(session: Session, claim: Claim, write_id: str) -> bool:
+    """Whether the job (still held by ``claim``) records ``write_id`` as its last write."""
+    return session.scalar(select(Job.last_write_id).where(*_held_by(claim))) == write_id
 
 
 def _progress_values(progress: ProgressUpdate) -> dict[str, Any]:
@@ -194,11 +212,17 @@ def _write_events(session: Session, store: CheckpointStore, job_id: str, progres
     append_events(session, job_id, progress.events)
 
 
-def save_checkpoint(db: Database, store: CheckpointStore, claim: Claim, checkpoint: NewCheckpoint) -> dict[str, Any]:
-    """Store a checkpoint (with the metrics written before it) and prune old ones, atomically; return
-    its public view."""
+def save_checkpoint(db: Database, store: CheckpointStore, claim: Claim,
+                    checkpoint: NewCheckpoint) -> dict[str, Any] | None:
+    """Store a checkpoint (with the metrics written before it) and prune old ones, atomically, once
+    however often retried; return its public view (None: an earlier try stored it)."""
     with db.write() as session:
-        _check_held(session, claim)
+        last_write = session.execute(select(Job.last_write_id).where(*_held_by(claim)).with_for_update()).first()
+        if last_write is None:
+            raise LeaseLost(claim.job_id)
+        if last_write[0] == checkpoint.write_id:
+            return None  # stored by a try whose commit's answer was lost
+        session.execute(_update_held(claim).values(last_write_id=checkpoint.write_id))
         return _store_checkpoint(session, store, claim.job_id, checkpoint)
 
 
@@ -229,11 +253,19 @@ def _store_checkpoint(session: Session, store: CheckpointStore, job_id: str, new
 
 def finish_job(db: Database, store: CheckpointStore, claim: Claim, status: JobStatus, *,
                error_code: str | None = None, error_message: str | None = None,
-               progress: ProgressUpdate | None = None, events_before: Sequence[NewEvent] = ()) -> None:
+               progress: ProgressUpdate | None = None, events_before: Sequence[NewEvent] = (),
+               write_id: str | None = None) -> None:
     """Move the job to a terminal status (or paused, or back to queued), after its last ``progress``,
     with the status event last: one transaction, so followers get the last metrics and the end in one read."""
     with db.write() as session:
-        job = _held_job(session, claim)
+        try:
+            job = _held_job(session, claim)
+        except LeaseLost:
+            if write_id is not None and session.scalar(select(Job.last_write_id).where(Job.id == claim.job_id)) \
+                    == write_id:
+                return  # ended by a try whose commit's answer was lost
+            raise
+        job.last_write_id = write_id
         if progress is not None:
             for key, value in _progress_values(progress).items():
                 setattr(job, key, value)

@@ -31,6 +31,7 @@ from rltrain_service.jobs.queue import (
     finish_job,
     heartbeat,
     load_claimed_job,
+    new_write_id,
     record_resume,
 )
 from rltrain_service.jobs.resolve import estimate_job
@@ -184,7 +185,8 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
         log.error("job %s failed (%s): %s\n%s", claim.job_id, code, message, traceback.format_exc())
         progress = hooks.take_progress()
         _retrying(settings, f"job {claim.job_id}: recording its failure", lambda: finish_job(
-            db, store, claim, JobStatus.FAILED, error_code=code, error_message=message, progress=progress))
+            db, store, claim, JobStatus.FAILED, error_code=code, error_message=message, progress=progress,
+            write_id=progress.write_id))
         return Outcome(job.id, JobStatus.FAILED, error_code=code)
     finally:
         beat.finished.set()
@@ -202,7 +204,8 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
     # back to the queue (the trainer saved a checkpoint first), and the next worker resumes from it.
     progress = hooks.take_progress()
     _retrying(settings, f"job {claim.job_id}: recording its end", lambda: finish_job(
-        db, store, claim, status, error_code=error_code, error_message=error_message, progress=progress))
+        db, store, claim, status, error_code=error_code, error_message=error_message, progress=progress,
+        write_id=progress.write_id))
     return Outcome(job.id, status, reason, error_code)
 
 
@@ -214,9 +217,10 @@ def _hand_back(db: Database, store: CheckpointStore, settings: Settings, claim: 
     log.warning("job %s: %s; handing it back to the queue", claim.job_id, reason)
     note = NewEvent("log", {"level": "warning", "message": f"attempt {claim.attempt} stopped: {reason}; "
                                                           "the job goes back to the queue"})
+    write_id = new_write_id()
     try:
         _retrying(settings, f"job {claim.job_id}: handing it back", lambda: finish_job(
-            db, store, claim, JobStatus.QUEUED, events_before=[note]),
+            db, store, claim, JobStatus.QUEUED, events_before=[note], write_id=write_id),
             stop=shutdown)
     except LeaseLost:
         return Outcome(claim.job_id, None, StopReason.LEASE_LOST)
