@@ -367,3 +367,32 @@ def test_the_database_password_never_appears_in_the_banner_or_the_log(database_u
         proc.terminate()
         rest = proc.communicate(timeout=30)[0]
     assert password not in "".join(lines) + rest
+
+
+def test_cli_status_says_when_a_jobs_worker_is_gone_and_where_it_resumed(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.serving import OPERATOR_KEY, REPO, Server, free_port
+
+    server = Server(tmp_path, free_port(), workers=0, extra_env={}).start()
+    db = Database(server.database_url)
+    try:
+        job = add_job(db, owner="operator")
+        claim = claim_next_job(db, "gone-worker", 30)
+        assert claim is not None
+        with db.write() as session:
+            session.execute(update(Job).where(Job.id == job.id).values(
+                heartbeat_at=utcnow() - timedelta(seconds=60),
+                last_resume={"attempt": 2, "checkpoint_id": None, "timestep": 0, "corrupt_skipped": 3,
+                             "started_over": True}))
+        env = {**os.environ, "RLTRAIN_API_URL": server.url, "RLTRAIN_API_KEY": OPERATOR_KEY, "COLUMNS": "200",
+               "PYTHONPATH": str(REPO)}
+        shown = subprocess.run([sys.executable, "-m", "rltrain.cli", "status", job.id], env=env,
+                               capture_output=True, text=True, timeout=60)
+        assert shown.returncode == 0, shown.stderr
+        assert "has not heartbeated since" in shown.stdout
+        assert "attempt 2 started over from timestep 0, 3 corrupt checkpoint(s) skipped" in shown.stdout
+    finally:
+        db.dispose()
+        server.stop()

@@ -221,6 +221,15 @@ def status(ctx: click.Context, job_id: str, as_json: bool) -> None:
                   + (f", {p.steps_per_second:,.0f} steps/s" if p.steps_per_second else ""))
     console.print(f"eval last {r.last_eval_return} best {r.best_eval_return} solved {r.solved}; "
                   f"mean return (last 100) {r.mean_return_last_100}")
+    if job.stale_since:
+        console.print(f"[yellow]its worker has not heartbeated since {job.stale_since:%Y-%m-%d %H:%M:%S} UTC[/yellow]: "
+                      "the job goes back to the queue when its lease ends (a cancel lands at once)")
+    resume = job.last_resume
+    if resume is not None:
+        skipped = f", {resume.corrupt_skipped} corrupt checkpoint(s) skipped" if resume.corrupt_skipped else ""
+        where = ("started over from timestep 0" if resume.started_over
+                 else f"resumed from checkpoint {resume.checkpoint_id} at timestep {resume.timestep:,}")
+        console.print(f"attempt {resume.attempt} {where}{skipped}")
     if job.error:
         console.print(f"[red]{job.error.code}[/red]: {job.error.message}")
 
