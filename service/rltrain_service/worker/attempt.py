@@ -155,11 +155,11 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
     if claim.attempt > 1:
         _retrying(settings, f"job {claim.job_id}: recording its resume",
                   lambda: _record_resume(db, claim, job.last_seq, search))
-    beat = Heartbeat(db, claim, settings, hooks, shutdown, job.running_seconds, spec.time_limit_seconds)
-    beat.start()
     extra = None
     if limit_memory:
         extra = max(estimate_job(spec).memory_bytes - WORKER_BASELINE_BYTES, 0) + settings.job_memory_headroom_bytes
+    beat = Heartbeat(db, claim, settings, hooks, shutdown, job.running_seconds, spec.time_limit_seconds)
+    beat.start()
     limit: int | None = None
     try:
         with memory_limit(extra) as limit:
