@@ -55,41 +55,43 @@ def _assert_requeued_with_a_checkpoint(db: Database, job_id: str) -> None:
     assert any(e.type == "checkpoint" and e.data["kind"] == "periodic" for e in events(db, job_id))
 
 
-def test_a_stalled_client_holds_serve_no_longer_than_its_grace_period(tmp_path):
-    server = start_server(tmp_path, workers=1, RLTRAIN_SHUTDOWN_GRACE_SECONDS="3")
+def _stop_serve_while_a_client_stalls(tmp_path, grace_seconds: int, stop, *, within: float) -> None:
+    """``serve`` (one worker training, a half-sent request open) stopped by ``stop(proc)``: it exits 0
+    ``within`` seconds of that, with its job requeued and checkpointed."""
+    server = start_server(tmp_path, workers=1, RLTRAIN_SHUTDOWN_GRACE_SECONDS=str(grace_seconds))
     db = Database(server.database_url)
     stalled = half_sent_request(server.port)
     try:
         job_id = _running_job(server, db)
-        started = time.monotonic()
-        server.proc.send_signal(signal.SIGTERM)
+        started = stop(server.proc)
         assert server.proc.wait(25) == 0
-        assert time.monotonic() - started < 15
+        assert time.monotonic() - started < within
         _assert_requeued_with_a_checkpoint(db, job_id)
     finally:
         stalled.close()
         db.dispose()
         server.stop()
+
+
+def test_a_stalled_client_holds_serve_no_longer_than_its_grace_period(tmp_path):
+    def sigterm(proc) -> float:
+        started = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        return started
+
+    _stop_serve_while_a_client_stalls(tmp_path, 3, sigterm, within=15)
 
 
 def test_a_second_signal_stops_serve_at_once_after_the_requeue(tmp_path):
-    server = start_server(tmp_path, workers=1, RLTRAIN_SHUTDOWN_GRACE_SECONDS="120")
-    db = Database(server.database_url)
-    stalled = half_sent_request(server.port)
-    try:
-        job_id = _running_job(server, db)
-        server.proc.send_signal(signal.SIGTERM)
+    def sigterm_then_sigint(proc) -> float:
+        proc.send_signal(signal.SIGTERM)
         time.sleep(1.0)
-        assert server.proc.poll() is None  # draining: the stalled client has 120 s
+        assert proc.poll() is None  # draining: the stalled client has 120 s
         started = time.monotonic()
-        server.proc.send_signal(signal.SIGINT)
-        assert server.proc.wait(20) == 0
-        assert time.monotonic() - started < 10
-        _assert_requeued_with_a_checkpoint(db, job_id)
-    finally:
-        stalled.close()
-        db.dispose()
-        server.stop()
+        proc.send_signal(signal.SIGINT)
+        return started
+
+    _stop_serve_while_a_client_stalls(tmp_path, 120, sigterm_then_sigint, within=10)
 
 
 def test_kill_9_of_serve_ends_its_workers_within_seconds_and_their_jobs_come_back(tmp_path):

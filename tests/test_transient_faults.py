@@ -74,6 +74,34 @@ class _Running:
         return job
 
 
+def _terminate_backends(url: str, keep_going, every: float) -> int:
+    """Terminate every other backend of the database every ``every`` seconds while ``keep_going()``, as a
+    restart or a failover does again and again; how many were terminated."""
+    killer = create_engine(url, isolation_level="AUTOCOMMIT")
+    terminated = 0
+    with killer.connect() as conn:
+        while keep_going():
+            terminated += sum(conn.execute(text(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                "WHERE datname = current_database() AND pid <> pg_backend_pid()")).scalars())
+            time.sleep(every)
+    killer.dispose()
+    return terminated
+
+
+def _recorded_statuses(app) -> list[int]:
+    """The status code of every response ``app`` gives from now on."""
+    statuses: list[int] = []
+
+    @app.middleware("http")
+    async def record(request, call_next):
+        response = await call_next(request)
+        statuses.append(response.status_code)
+        return response
+
+    return statuses
+
+
 def _assert_history_reads_as_one_run(db: Database, job_id: str) -> None:
     episodes = _episode_metrics(db, job_id)
     duplicated = [e for e, n in Counter(episodes).items() if n > 1]
@@ -170,16 +198,8 @@ def test_postgres_backends_terminated_mid_write_never_fail_the_job(settings, db)
     job = add_job(db, **LONG_JOB)
     running = _Running(settings, db, job.id)
     _wait_for_progress(db, job.id, 1000)
-    killer = create_engine(settings.resolved_database_url(), isolation_level="AUTOCOMMIT")
-    terminated = 0
-    with killer.connect() as conn:
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline:  # as a restart or a failover does, again and again
-            terminated += sum(conn.execute(text(
-                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                "WHERE datname = current_database() AND pid <> pg_backend_pid()")).scalars())
-            time.sleep(0.25)
-    killer.dispose()
+    deadline = time.monotonic() + 3.0
+    terminated = _terminate_backends(settings.resolved_database_url(), lambda: time.monotonic() < deadline, 0.25)
     finished = running.finish()
     assert terminated > 0
     assert finished.status == "succeeded", (finished.error_code, finished.error_message)
@@ -257,28 +277,14 @@ def test_clients_see_only_503s_while_postgres_backends_are_terminated_and_every_
     app = create_app(Settings(data_dir=tmp_path, database_url=database_url, max_active_jobs_per_user=1000,
                               max_submissions_per_minute=1000))
     key = create_key(db, "hal")[1]
-    statuses: list[int] = []
-
-    @app.middleware("http")
-    async def record(request, call_next):
-        response = await call_next(request)
-        statuses.append(response.status_code)
-        return response
+    statuses = _recorded_statuses(app)
 
     with _ServerThread(app) as running:
         url = f"http://127.0.0.1:{running.port}"
         stop = threading.Event()
 
         def terminate_backends() -> int:
-            killer = create_engine(database_url, isolation_level="AUTOCOMMIT")
-            killed = 0
-            with killer.connect() as conn:
-                while not stop.wait(0.2):
-                    killed += sum(conn.execute(text(
-                        "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                        "WHERE datname = current_database() AND pid <> pg_backend_pid()")).scalars())
-            killer.dispose()
-            return killed
+            return _terminate_backends(database_url, lambda: not stop.is_set(), 0.2)
 
         def submit_five(i: int) -> list[str]:
             with Client(url, api_key=key, max_retries=20) as client:
@@ -332,13 +338,7 @@ def test_a_postgres_restart_under_load_loses_nothing_and_the_service_recovers_by
     app = create_app(settings.model_copy(update={"max_active_jobs_per_user": 1000,
                                                  "max_submissions_per_minute": 1000}))
     key = create_key(db, "ivy")[1]
-    statuses: list[int] = []
-
-    @app.middleware("http")
-    async def record(request, call_next):
-        response = await call_next(request)
-        statuses.append(response.status_code)
-        return response
+    statuses = _recorded_statuses(app)
 
     job = add_job(db, owner="ivy", **LONG_JOB)
     running = _Running(settings, db, job.id)

@@ -85,6 +85,7 @@ class ResourceEstimate:
     parameters: int  # network parameters, every network
     checkpoint_bytes: int  # its largest checkpoint
     memory_field: str = "hidden_sizes"  # the hyperparameter a memory refusal names
+    checkpoint_field: str = "hidden_sizes"  # the hyperparameter a checkpoint-size refusal names
     memory_what: str = "the networks and their checkpoints"  # what takes the memory, in words
 
 

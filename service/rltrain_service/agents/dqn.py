@@ -92,7 +92,8 @@ class DQN(Agent):
         checkpoint = networks.checkpoint_bytes + buffer  # a checkpoint holds the filled buffer
         return ResourceEstimate(memory_bytes=WORKER_BASELINE_BYTES + buffer + CHECKPOINT_COPIES * checkpoint,
                                 parameters=networks.parameters, checkpoint_bytes=checkpoint,
-                                memory_field="buffer_size", memory_what="the replay buffer and its checkpoints")
+                                memory_field="buffer_size", checkpoint_field="buffer_size",
+                                memory_what="the replay buffer and its checkpoints")
 
     def __init__(self, observation_space, action_space, hyperparameters, seed):
         super().__init__(observation_space, action_space, hyperparameters, seed)

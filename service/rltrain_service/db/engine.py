@@ -98,8 +98,6 @@ def max_blob_bytes(url: str) -> int:
     (1,000,000,000 bytes by default), or PostgreSQL's 1 GiB."""
     if make_url(url).get_backend_name() != "sqlite":
         return POSTGRES_MAX_BLOB_BYTES
-    import sqlite3
-
     connection = sqlite3.connect(":memory:")
     try:
         return int(connection.getlimit(sqlite3.SQLITE_LIMIT_LENGTH))

@@ -187,15 +187,15 @@ def record_progress(db: Database, store: CheckpointStore, claim: Claim, progress
         update_ = (_update_held(claim).where(Job.last_write_id.is_distinct_from(progress.write_id))
                    .values(**_progress_values(progress), last_write_id=progress.write_id))
         if session.execute(update_).rowcount != 1:  # type: ignore[attr-defined]
-            if _already_written(session, claim, progress.write_id):
+            if _already_written(session, claim.job_id, progress.write_id):
                 return
             raise LeaseLost(claim.job_id)
         _write_events(session, store, claim.job_id, progress)
 
 
-def _already_written(session: Session, claim: Claim, write_id: str) -> bool:
-    """Whether the job (still held by ``claim``) records ``write_id`` as its last write."""
-    return session.scalar(select(Job.last_write_id).where(*_held_by(claim))) == write_id
+def _already_written(session: Session, job_id: str, write_id: str) -> bool:
+    """Whether the job records ``write_id`` as its last write: an earlier try of this write committed."""
+    return session.scalar(select(Job.last_write_id).where(Job.id == job_id)) == write_id
 
 
 def _progress_values(progress: ProgressUpdate) -> dict[str, Any]:
@@ -217,10 +217,8 @@ def save_checkpoint(db: Database, store: CheckpointStore, claim: Claim,
     """Store a checkpoint (with the metrics written before it) and prune old ones, atomically, once
     however often retried; return its public view (None: an earlier try stored it)."""
     with db.write() as session:
-        last_write = session.execute(select(Job.last_write_id).where(*_held_by(claim)).with_for_update()).first()
-        if last_write is None:
-            raise LeaseLost(claim.job_id)
-        if last_write[0] == checkpoint.write_id:
+        _check_held(session, claim)
+        if _already_written(session, claim.job_id, checkpoint.write_id):
             return None  # stored by a try whose commit's answer was lost
         session.execute(_update_held(claim).values(last_write_id=checkpoint.write_id))
         return _store_checkpoint(session, store, claim.job_id, checkpoint)
@@ -261,8 +259,7 @@ def finish_job(db: Database, store: CheckpointStore, claim: Claim, status: JobSt
         try:
             job = _held_job(session, claim)
         except LeaseLost:
-            if write_id is not None and session.scalar(select(Job.last_write_id).where(Job.id == claim.job_id)) \
-                    == write_id:
+            if write_id is not None and _already_written(session, claim.job_id, write_id):
                 return  # ended by a try whose commit's answer was lost
             raise
         job.last_write_id = write_id

@@ -73,8 +73,7 @@ def _check_resources(spec: JobCreate, estimate: ResourceEstimate, settings: Sett
                                   f"{_gib(settings.max_job_memory_bytes)} (max_job_memory_bytes)")
     checkpoint_limit = min(settings.max_checkpoint_bytes, max_blob_bytes(settings.resolved_database_url()))
     if estimate.checkpoint_bytes > checkpoint_limit:
-        field = "buffer_size" if estimate.memory_field == "buffer_size" else "hidden_sizes"
-        raise ValidationFailed.at(["hyperparameters", field],
+        raise ValidationFailed.at(["hyperparameters", estimate.checkpoint_field],
                                   f"a checkpoint would be about {_gib(estimate.checkpoint_bytes)}; the database takes "
                                   f"at most {_gib(checkpoint_limit)} per checkpoint")
     if spec.eval.every_timesteps is not None and max_episode_steps:
@@ -90,8 +89,7 @@ def _check_resources(spec: JobCreate, estimate: ResourceEstimate, settings: Sett
         least = -(-estimate.checkpoint_bytes // MAX_CHECKPOINT_BYTES_PER_STEP)
         raise ValidationFailed.at(["checkpoint", "every_timesteps"],
                                   f"a checkpoint of about {_gib(estimate.checkpoint_bytes)} every {every_steps:,} "
-                                  f"steps "
-                                  f"writes more than {MAX_CHECKPOINT_BYTES_PER_STEP // 1024} KiB per step; "
+                                  f"steps writes more than {MAX_CHECKPOINT_BYTES_PER_STEP // 1024} KiB per step; "
                                   f"checkpoint every {least:,} steps or more")
     if every_seconds is not None and estimate.checkpoint_bytes > MAX_CHECKPOINT_BYTES_PER_SECOND * every_seconds:
         seconds = estimate.checkpoint_bytes / MAX_CHECKPOINT_BYTES_PER_SECOND
