@@ -74,14 +74,24 @@ def revoke_key(db: Database, key_id: str) -> ApiKey:
         return row
 
 
-def authenticate(db: Database, settings: Settings, presented: str | None) -> Principal:
-    """The principal a presented key stands for; raises ``Unauthorized`` when auth is on and it is bad."""
+def without_database(settings: Settings, presented: str | None) -> Principal | None:
+    """The principal when no stored key is needed to tell (auth off, the operator key); None when it is.
+    Raises ``Unauthorized`` when auth is on and no key is presented."""
     if not settings.auth:
         return Principal(LOCAL)
     if not presented:
         raise Unauthorized()
     if settings.api_key and hmac.compare_digest(presented.encode(), settings.api_key.encode()):
         return Principal(OPERATOR)
+    return None
+
+
+def authenticate(db: Database, settings: Settings, presented: str | None) -> Principal:
+    """The principal a presented key stands for; raises ``Unauthorized`` when auth is on and it is bad."""
+    known = without_database(settings, presented)
+    if known is not None:
+        return known
+    assert presented is not None  # without_database refused a missing key
     with db.read() as session:
         row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(presented)))
     if row is None or row.revoked_at is not None:

@@ -5,21 +5,26 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from rltrain_service.auth import Principal, authenticate
+from rltrain_service.auth import Principal, authenticate, without_database
 from rltrain_service.db.engine import Database
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.settings import Settings
 
+# The dependencies are ``async def`` unless they wait on the database: FastAPI runs each plain ``def``
+# dependency in a worker thread of its own, and that hand-off cost more of the API's CPU than the
+# request's own work (docs/benchmarks.md, eighth session).
 
-def get_db(request: Request) -> Database:
+
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -29,14 +34,18 @@ bearer = HTTPBearer(auto_error=False, scheme_name="apiKey", bearerFormat="rlt_..
                     description="An API key: `rltrain keys create`, or the one `rltrain serve` saved on first start.")
 
 
-def get_principal(request: Request,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
-    """The caller, from ``Authorization: Bearer <key>``; 401 when auth is on and the key is missing or bad."""
+async def get_principal(request: Request,
+                        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
+    """The caller, from ``Authorization: Bearer <key>``; 401 when auth is on and the key is missing or bad.
+    Only a stored key's lookup goes to a thread; auth off and the operator key need no database."""
     cached = getattr(request.state, "principal", None)
     if cached is not None:
         return cached
-    principal = authenticate(request.app.state.db, request.app.state.settings,
-                             credentials.credentials if credentials is not None else None)
+    settings: Settings = request.app.state.settings
+    presented = credentials.credentials if credentials is not None else None
+    principal = without_database(settings, presented)
+    if principal is None:
+        principal = await run_in_threadpool(authenticate, request.app.state.db, settings, presented)
     request.state.principal = principal
     return principal
 
@@ -58,7 +67,7 @@ def _query_names(dependant: Dependant) -> set[str]:
     return names
 
 
-def reject_unknown_query_parameters(request: Request) -> None:
+async def reject_unknown_query_parameters(request: Request) -> None:
     """A query parameter the operation does not take is a 422 naming it (a typo such as ``?statuz=``
     would otherwise be ignored in silence, and the answer look right)."""
     route = request.scope.get("route")

@@ -119,11 +119,12 @@ class BodySizeLimit:
     def __init__(self, app, max_bytes: int):
         self.app = app
         self.max_bytes = max_bytes
+        self.too_large = error_response(413, "payload_too_large", f"request body is larger than {max_bytes} bytes")
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
             return await self.app(scope, receive, send)
-        too_large = error_response(413, "payload_too_large", f"request body is larger than {self.max_bytes} bytes")
+        too_large = self.too_large
         declared = dict(scope.get("headers") or []).get(b"content-length", b"")
         if declared.isdigit() and int(declared) > self.max_bytes:
             return await too_large(scope, receive, send)
