@@ -14,7 +14,22 @@ from typing_extensions import Unpack
 
 from rltrain import _core
 from rltrain._errors import TransportError
-from rltrain._models import AgentInfo, Checkpoint, EnvInfo, Event, Health, Job, JobFields, JobPage, Metric, PolicyTable
+from rltrain._models import (
+    AgentInfo,
+    Checkpoint,
+    EnvInfo,
+    Event,
+    Group,
+    GroupPage,
+    Health,
+    Job,
+    JobFields,
+    JobPage,
+    Metric,
+    PolicyTable,
+    Sweep,
+    SweepPage,
+)
 from rltrain.policy import Policy
 
 T = TypeVar("T")
@@ -73,6 +88,103 @@ class AsyncClient:
         """Submit a job (every field of JobCreate as a keyword argument); retried safely under one
         Idempotency-Key (generated unless given)."""
         return await self._drive(_core.submit(self.settings, dict(fields), idempotency_key))
+
+    async def submit_group(self, *, seeds: list[int] | None = None, n_seeds: int | None = None,
+                     idempotency_key: str | None = None, **fields: Unpack[JobFields]) -> Group:
+        """Submit one job spec once per seed (``seeds``, or ``n_seeds`` for seeds 0 to n-1); takes the
+        fields of ``submit()`` except ``seed``. All the jobs are created or none."""
+        return await self._drive(_core.submit_group(self.settings, dict(fields), seeds, n_seeds, idempotency_key))
+
+    async def group(self, group_id: str, *, metrics: list[str] | None = None, kind: str = "eval", points: int = 100,
+              min_seed_fraction: float = 0.5) -> Group:
+        """A group with its statistics over seeds: per metric (default ``eval_return_mean``) the curve of
+        mean, std, median, IQM and its 95 % CI on a common grid, and the final-performance table."""
+        return await self._drive(_core.get_group(self.settings, group_id, metrics, kind, points, min_seed_fraction))
+
+    async def list_groups(self, *, limit: int = 50, cursor: str | None = None) -> GroupPage:
+        """One page of groups, newest first."""
+        return await self._drive(_core.list_groups(self.settings, limit, cursor))
+
+    async def cancel_group(self, group_id: str) -> Group:
+        """Cancel every unfinished job of the group."""
+        return await self._drive(_core.group_action(self.settings, group_id, "cancel"))
+
+    async def pause_group(self, group_id: str) -> Group:
+        """Pause every queued or running job of the group."""
+        return await self._drive(_core.group_action(self.settings, group_id, "pause"))
+
+    async def resume_group(self, group_id: str) -> Group:
+        """Queue every paused job of the group again."""
+        return await self._drive(_core.group_action(self.settings, group_id, "resume"))
+
+    async def wait_group(self, group_id: str, timeout: float = 600.0, poll_interval: float = 1.0) -> Group:
+        """Poll until every job of the group has finished; returns the group with its statistics."""
+        return await self._drive(_core.wait_group(self.settings, group_id, timeout, poll_interval, time.monotonic))
+
+    async def clone(self, job_id: str, *, idempotency_key: str | None = None, **overrides: Any) -> Job:
+        """A new job from this one's resolved spec with ``overrides`` (any submit() field but agent and env;
+        hyperparameters, env_kwargs, eval and checkpoint merge key by key). Without ``seed`` the clone keeps
+        the original's and trains the same way."""
+        return await self._drive(_core.clone(self.settings, job_id, overrides, idempotency_key))
+
+    async def export_metrics(self, job_id: str, path: str | Path | None = None, *, format: str = "csv",
+                       kind: str | None = None) -> bytes:
+        """Every metric of the job (or of one ``kind``) as ``csv`` or ``jsonl``; also written to ``path``."""
+        if format not in ("csv", "jsonl"):
+            raise ValueError(f"format is csv or jsonl, not {format!r}")
+        params = {"kind": kind} if kind else None
+        payload = await self._drive(_core.export(self.settings, f"/jobs/{job_id}/metrics.{format}", params))
+        return _written(payload, path)
+
+    async def export_group_curves(self, group_id: str, path: str | Path | None = None, *,
+                            metrics: list[str] | None = None, kind: str = "eval", points: int = 100) -> bytes:
+        """The group's aggregate curves as CSV (one row per metric and grid point); also written to ``path``."""
+        params: dict[str, Any] = {"kind": kind, "points": points, **({"metric": list(metrics)} if metrics else {})}
+        payload = await self._drive(_core.export(self.settings, f"/groups/{group_id}/curves.csv", params))
+        return _written(payload, path)
+
+    async def export_onnx(self, job_id: str, checkpoint: str = "best", path: str | Path | None = None) -> bytes:
+        """The checkpoint's greedy policy as an ONNX model (input ``observation``; outputs ``action`` and
+        ``values``; spaces and versions in its metadata); also written to ``path``. Tabular policies:
+        ``policy_table()``."""
+        payload = await self._drive(_core.export(self.settings, f"/jobs/{job_id}/checkpoints/{checkpoint}/onnx"))
+        return _written(payload, path)
+
+    async def export_tensorboard(self, job_or_group_id: str, path: str | Path | None = None) -> bytes:
+        """TensorBoard event files of a job (``job_...``) or of a group (``grp_...``, one run per seed), as a
+        ``.tar.gz``; also written to ``path``."""
+        kind = "groups" if job_or_group_id.startswith("grp_") else "jobs"
+        payload = await self._drive(_core.export(self.settings, f"/{kind}/{job_or_group_id}/tensorboard"))
+        return _written(payload, path)
+
+    async def submit_sweep(self, *, job: dict[str, Any], space: dict[str, Any], n_trials: int, method: str = "tpe",
+                     seeds: list[int] | None = None, n_seeds: int | None = None, max_concurrent: int = 2,
+                     objective: dict[str, Any] | None = None, pruner: dict[str, Any] | None = None,
+                     sampler_seed: int = 0, name: str | None = None) -> Sweep:
+        """Start a hyperparameter search over ``space`` (name -> ``{"type": "float" | "int", "low", "high",
+        "log"}`` or ``{"type": "choice", "choices": [...]}``); each trial trains ``job`` (submit() fields
+        without seed) with its hyperparameters on ``seeds`` (or seeds 0 to ``n_seeds`` - 1)."""
+        body: dict[str, Any] = {"job": job, "space": space, "n_trials": n_trials, "method": method,
+                                "max_concurrent": max_concurrent, "sampler_seed": sampler_seed}
+        extra = {"seeds": seeds, "n_seeds": n_seeds, "objective": objective, "pruner": pruner, "name": name}
+        body.update({k: v for k, v in extra.items() if v is not None})
+        return await self._drive(_core.submit_sweep(self.settings, body))
+
+    async def sweep(self, sweep_id: str) -> Sweep:
+        """A sweep: its trials ranked by objective, and the best so far."""
+        return await self._drive(_core.get_sweep(self.settings, sweep_id))
+
+    async def list_sweeps(self, *, limit: int = 50, cursor: str | None = None) -> SweepPage:
+        """One page of sweeps, newest first."""
+        return await self._drive(_core.list_sweeps(self.settings, limit, cursor))
+
+    async def cancel_sweep(self, sweep_id: str) -> Sweep:
+        """Stop a sweep: no more trials, and its running trials' jobs cancelled."""
+        return await self._drive(_core.cancel_sweep(self.settings, sweep_id))
+
+    async def wait_sweep(self, sweep_id: str, timeout: float = 3600.0, poll_interval: float = 2.0) -> Sweep:
+        """Poll until the sweep has finished (or was cancelled)."""
+        return await self._drive(_core.wait_sweep(self.settings, sweep_id, timeout, poll_interval, time.monotonic))
 
     async def get(self, job_id: str) -> Job:
         """One job."""
@@ -175,3 +287,9 @@ class AsyncClient:
                 if not reconnect or failures > max_reconnects:
                     raise TransportError(f"event stream of {job_id}: {exc}") from exc
                 await asyncio.sleep(_core.reconnect_delay(failures))
+
+
+def _written(payload: bytes, path: str | Path | None) -> bytes:
+    if path is not None:
+        Path(path).write_bytes(payload)
+    return payload

@@ -26,12 +26,16 @@ from rltrain._models import (
     Checkpoint,
     EnvInfo,
     Event,
+    Group,
+    GroupPage,
     Health,
     Job,
     JobFields,
     JobPage,
     Metric,
     PolicyTable,
+    Sweep,
+    SweepPage,
 )
 from rltrain.paths import key_sources, read_local_key
 
@@ -172,6 +176,84 @@ def submit(s: Settings, fields: dict[str, Any], idempotency_key: str | None) -> 
     return (yield from _json(s, "POST", "/jobs", Job.model_validate, json=body, headers=headers, retry=True))
 
 
+def submit_group(s: Settings, fields: dict[str, Any], seeds: list[int] | None, n_seeds: int | None,
+                 idempotency_key: str | None) -> Flow[Group]:
+    """``POST /groups``: the job fields (as ``submit()`` takes them, without ``seed``) once per seed."""
+    unknown = set(fields) - set(JobFields.__annotations__)
+    if unknown:
+        raise TypeError(f"submit_group() got unexpected fields: {', '.join(sorted(unknown))}")
+    body: dict[str, Any] = {"job": {k: v for k, v in fields.items() if v is not None}}
+    if seeds is not None:
+        body["seeds"] = list(seeds)
+    if n_seeds is not None:
+        body["n_seeds"] = n_seeds
+    headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+    return (yield from _json(s, "POST", "/groups", Group.model_validate, json=body, headers=headers, retry=True))
+
+
+def get_group(s: Settings, group_id: str, metrics: list[str] | None, kind: str, points: int,
+              min_seed_fraction: float) -> Flow[Group]:
+    params: dict[str, Any] = {"kind": kind, "points": points, "min_seed_fraction": min_seed_fraction}
+    if metrics:
+        params["metric"] = list(metrics)
+    return (yield from _json(s, "GET", f"/groups/{group_id}", Group.model_validate, params=params))
+
+
+def list_groups(s: Settings, limit: int, cursor: str | None) -> Flow[GroupPage]:
+    params = {k: v for k, v in {"limit": limit, "cursor": cursor}.items() if v is not None}
+    return (yield from _json(s, "GET", "/groups", GroupPage.model_validate, params=params))
+
+
+def group_action(s: Settings, group_id: str, name: str) -> Flow[Group]:
+    """``cancel``, ``pause`` or ``resume`` every job of the group it applies to."""
+    return (yield from _json(s, "POST", f"/groups/{group_id}/{name}", Group.model_validate))
+
+
+def wait_group(s: Settings, group_id: str, timeout: float, poll_interval: float,
+               clock: Callable[[], float]) -> Flow[Group]:
+    """Poll until every job of the group has finished; then the group with its statistics."""
+    yield from poll(lambda: get_group(s, group_id, None, "eval", 2, 0.5), lambda group: group.is_finished,
+                    lambda group: f"group {group_id} still {group.state} ({group.status})", timeout, poll_interval,
+                    clock)
+    return (yield from get_group(s, group_id, None, "eval", 100, 0.5))
+
+
+def clone(s: Settings, job_id: str, overrides: dict[str, Any], idempotency_key: str | None) -> Flow[Job]:
+    headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+    return (yield from _json(s, "POST", f"/jobs/{job_id}/clone", Job.model_validate, json=overrides, headers=headers,
+                             retry=True))
+
+
+def export(s: Settings, path: str, params: dict[str, Any] | None = None) -> Flow[bytes]:
+    """The bytes of an export (``/jobs/{id}/metrics.csv``, ``/groups/{id}/tensorboard``, ...)."""
+    response = yield from _send(s, Exchange("GET", f"{API_PREFIX}{path}", params=params), retry=True)
+    return response.content
+
+
+def submit_sweep(s: Settings, body: dict[str, Any]) -> Flow[Sweep]:
+    return (yield from _json(s, "POST", "/sweeps", Sweep.model_validate, json=body, retry=False))
+
+
+def get_sweep(s: Settings, sweep_id: str) -> Flow[Sweep]:
+    return (yield from _json(s, "GET", f"/sweeps/{sweep_id}", Sweep.model_validate))
+
+
+def list_sweeps(s: Settings, limit: int, cursor: str | None) -> Flow[SweepPage]:
+    params = {k: v for k, v in {"limit": limit, "cursor": cursor}.items() if v is not None}
+    return (yield from _json(s, "GET", "/sweeps", SweepPage.model_validate, params=params))
+
+
+def cancel_sweep(s: Settings, sweep_id: str) -> Flow[Sweep]:
+    return (yield from _json(s, "POST", f"/sweeps/{sweep_id}/cancel", Sweep.model_validate))
+
+
+def wait_sweep(s: Settings, sweep_id: str, timeout: float, poll_interval: float,
+               clock: Callable[[], float]) -> Flow[Sweep]:
+    return (yield from poll(lambda: get_sweep(s, sweep_id), lambda sweep: sweep.is_finished,
+                            lambda sweep: f"sweep {sweep_id} still running ({sweep.trial_counts})", timeout,
+                            poll_interval, clock))
+
+
 def get(s: Settings, job_id: str) -> Flow[Job]:
     return (yield from _json(s, "GET", f"/jobs/{job_id}", Job.model_validate))
 
@@ -188,15 +270,23 @@ def action(s: Settings, job_id: str, name: str) -> Flow[Job]:
     return (yield from _json(s, "POST", f"/jobs/{job_id}/{name}", Job.model_validate))
 
 
-def wait(s: Settings, job_id: str, timeout: float, poll_interval: float, clock: Callable[[], float]) -> Flow[Job]:
+def poll(fetch: Callable[[], Flow[T]], finished: Callable[[T], bool], still: Callable[[T], str], timeout: float,
+         poll_interval: float, clock: Callable[[], float]) -> Flow[T]:
+    """``fetch`` every ``poll_interval`` until ``finished``; after ``timeout``, ``Timeout`` saying how it
+    ``still`` is."""
     deadline = clock() + timeout
     while True:
-        job = yield from get(s, job_id)
-        if job.is_finished:
-            return job
+        value = yield from fetch()
+        if finished(value):
+            return value
         if clock() >= deadline:
-            raise Timeout(f"job {job_id} still {job.status} after {timeout} s")
+            raise Timeout(f"{still(value)} after {timeout} s")
         yield Sleep(min(poll_interval, max(deadline - clock(), 0.01)))
+
+
+def wait(s: Settings, job_id: str, timeout: float, poll_interval: float, clock: Callable[[], float]) -> Flow[Job]:
+    return (yield from poll(lambda: get(s, job_id), lambda job: job.is_finished,
+                            lambda job: f"job {job_id} still {job.status}", timeout, poll_interval, clock))
 
 
 def _all_pages(s: Settings, path: str, params: dict[str, Any], parse: Callable[[Any], T]) -> Flow[list[T]]:

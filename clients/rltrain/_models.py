@@ -103,6 +103,9 @@ class Job(_Model):
     time_limit_seconds: float | None = None
     stale_since: datetime | None = None  # running, but its worker stopped heartbeating at this time
     last_resume: ResumeInfo | None = None
+    group_id: str | None = None  # the group this job is one seed of
+    # what trains the job again the same way (manifest["job"] is a submit() body) and where it trained
+    manifest: dict[str, Any] | None = None
 
     @property
     def is_finished(self) -> bool:
@@ -186,3 +189,115 @@ class EnvInfo(_Model):
     env_kwargs_schema: dict[str, Any]
     solved_return: float | None = None
     agents: list[str] = []
+
+
+class Summary(_Model):
+    """Aggregates of one number per seed: mean, std, median, IQM and the IQM's 95 % bootstrap interval."""
+
+    n: int
+    mean: float
+    std: float
+    median: float
+    iqm: float
+    iqm_ci_low: float
+    iqm_ci_high: float
+
+
+class Curve(_Model):
+    """One metric over a group's seeds on a common timestep grid (null where too few seeds have data)."""
+
+    kind: str
+    timestep: list[float]
+    n_seeds: list[int]
+    mean: list[float | None]
+    std: list[float | None]
+    median: list[float | None]
+    iqm: list[float | None]
+    iqm_ci_low: list[float | None]
+    iqm_ci_high: list[float | None]
+    seeds_with_data: int
+    min_seeds: int
+    cut_at: float | None = None
+    note: str | None = None
+
+
+class SeedResult(_Model):
+    job_id: str
+    seed: int
+    status: str
+    timesteps: int
+    final_eval_return: float | None = None
+    best_eval_return: float | None = None
+    solved: bool = False
+    steps_to_solve: int | None = None
+
+
+class FinalTable(_Model):
+    seeds: list[SeedResult]
+    final_eval_return: Summary | None = None
+    best_eval_return: Summary | None = None
+    solved_threshold: float | None = None
+    fraction_solved: float = 0.0
+    steps_to_solve: Summary | None = None
+
+
+class Group(_Model):
+    """A group: one job spec trained once per seed; ``curves`` and ``final`` when read with ``group()``."""
+
+    id: str
+    name: str | None = None
+    created_at: datetime
+    seeds: list[int]
+    job_ids: list[str]
+    status: dict[str, int]
+    state: str  # running | queued | paused | finished
+    job: dict[str, Any]
+    curves: dict[str, Curve | None] | None = None
+    final: FinalTable | None = None
+
+    @property
+    def is_finished(self) -> bool:
+        return self.state == "finished"
+
+
+class GroupPage(_Model):
+    data: list[Group]
+    next_cursor: str | None = None
+
+
+class Trial(_Model):
+    """One trial of a sweep: its hyperparameters, the group of seeds that trains them, how it ended."""
+
+    number: int
+    hyperparameters: dict[str, Any]
+    group_id: str | None = None  # None: the agent refused its hyperparameters (see error)
+    state: str  # running | complete | pruned | failed
+    error: str | None = None
+    objective: float | None = None
+    last_intermediate: float | None = None
+    evaluations: int = 0
+    created_at: datetime
+    finished_at: datetime | None = None
+
+
+class Sweep(_Model):
+    """A hyperparameter search: its trials ranked by objective (complete ones best first) and the best."""
+
+    id: str
+    name: str | None = None
+    status: str  # running | finished | cancelled
+    created_at: datetime
+    finished_at: datetime | None = None
+    request: dict[str, Any]
+    trial_counts: dict[str, int]
+    trials: list[Trial]
+    best: Trial | None = None
+
+    @property
+    def is_finished(self) -> bool:
+        return self.status != "running"
+
+
+class SweepPage(_Model):
+    data: list[Sweep]
+    next_cursor: str | None = None

@@ -69,6 +69,12 @@ class ValidationFailed(ServiceError):
         where = ".".join(str(p) for p in loc)
         return cls(f"{where}: {message}", detail=[{"loc": loc, "msg": message}])
 
+    def under(self, *prefix: str | int) -> ValidationFailed:
+        """The same problems, located inside ``prefix`` (a job spec checked as the ``job`` of a group)."""
+        detail = [{**d, "loc": [*prefix, *d.get("loc", [])]} for d in self.detail or []]
+        message = "; ".join(f"{'.'.join(str(p) for p in d['loc'])}: {d.get('msg', 'invalid')}" for d in detail)
+        return ValidationFailed(message or self.message, detail=detail)
+
 
 def describe_pydantic_errors(errors: Sequence[Mapping[str, Any]], prefix: list[str | int]) -> ValidationFailed:
     """Turn pydantic's error list into one ValidationFailed whose message names every bad field."""

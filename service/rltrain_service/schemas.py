@@ -50,6 +50,15 @@ class ResumeInfo(BaseModel):
     started_over: bool = Field(..., description="True when no checkpoint could be resumed from.")
 
 
+class Manifest(BaseModel):
+    job: dict[str, Any] = Field(..., description="The resolved spec as a POST /jobs body (seed included).")
+    seed: int
+    versions: dict[str, str] | None = Field(
+        ..., description="Library versions of the worker that trained the latest attempt (null until claimed).")
+    device: str | None = Field(..., description="Where the latest attempt trained (null until claimed).")
+    service_version: str
+
+
 class JobPublic(JobSpec):
     """A job as the API shows it: its resolved spec (every option, defaults filled in) and its state."""
 
@@ -71,6 +80,9 @@ class JobPublic(JobSpec):
         None, description="A running job whose worker stopped heartbeating: its last heartbeat. The job goes "
                           "back to the queue when its lease expires (a cancel lands at once).")
     last_resume: ResumeInfo | None = Field(None, description="Where the latest attempt resumed from.")
+    group_id: str | None = Field(None, description="The group this job is one seed of (POST /groups).")
+    manifest: Manifest | None = Field(None, description="What trains the job again the same way (POST "
+                                                        "manifest.job to /jobs), and where it trained.")
 
 
 class JobsPublic(BaseModel):
@@ -167,3 +179,106 @@ class Health(BaseModel):
     database: Literal["ok", "unreachable", "unwritable"] = Field(
         ..., description="Whether the API can read and write its database (a write is probed).")
     problem: str | None = Field(None, description="What is wrong, when something is.")
+
+
+class SummaryPublic(BaseModel):
+    """Aggregates of one number per seed."""
+
+    n: int
+    mean: float
+    std: float
+    median: float
+    iqm: float = Field(..., description="Interquartile mean: the mean of the middle 50 % of seeds.")
+    iqm_ci_low: float = Field(..., description="95 % bootstrap confidence interval of the IQM, low end.")
+    iqm_ci_high: float
+
+
+class CurvePublic(BaseModel):
+    """One metric over seeds on a common timestep grid (each seed interpolated onto it, never past its
+    first or last point). Where a gap leaves too few seeds the aggregates are null."""
+
+    kind: Literal["episode", "train", "eval"]
+    timestep: list[float]
+    n_seeds: list[int] = Field(..., description="Seeds with data at each grid point.")
+    mean: list[float | None]
+    std: list[float | None]
+    median: list[float | None]
+    iqm: list[float | None]
+    iqm_ci_low: list[float | None]
+    iqm_ci_high: list[float | None]
+    seeds_with_data: int
+    min_seeds: int = Field(..., description="Seeds a grid point needs (min_seed_fraction of seeds_with_data).")
+    cut_at: float | None = Field(..., description="Where the curve stops early because fewer seeds reach further.")
+    note: str | None
+
+
+class SeedResult(BaseModel):
+    job_id: str
+    seed: int
+    status: str
+    timesteps: int
+    final_eval_return: float | None
+    best_eval_return: float | None
+    solved: bool = Field(..., description="An evaluation reached the solved threshold.")
+    steps_to_solve: int | None = Field(..., description="The timestep of the first evaluation that did.")
+
+
+class FinalTable(BaseModel):
+    seeds: list[SeedResult]
+    final_eval_return: SummaryPublic | None = Field(..., description="Over each seed's last evaluation.")
+    best_eval_return: SummaryPublic | None
+    solved_threshold: float | None
+    fraction_solved: float
+    steps_to_solve: SummaryPublic | None = Field(..., description="Over the seeds that solved.")
+
+
+class GroupPublic(BaseModel):
+    id: str
+    name: str | None
+    created_at: datetime
+    seeds: list[int]
+    job_ids: list[str] = Field(..., description="One job per seed, in the order of seeds.")
+    status: dict[str, int] = Field(..., description="How many of the group's jobs have each status.")
+    state: Literal["running", "queued", "paused", "finished"] = Field(
+        ..., description="running if any job runs, else queued if any waits, else paused if any is, else finished.")
+    job: dict[str, Any] = Field(..., description="The resolved job spec every seed shares (without its seed).")
+    curves: dict[str, CurvePublic | None] | None = Field(
+        None, description="GET /groups/{id} only: per metric its aggregate curve (null: no seed has it yet).")
+    final: FinalTable | None = Field(
+        None, description="GET /groups/{id} only: final performance per seed and over seeds.")
+
+
+class GroupsPublic(BaseModel):
+    data: list[GroupPublic]
+    next_cursor: str | None
+
+
+class TrialPublic(BaseModel):
+    number: int
+    hyperparameters: dict[str, Any] = Field(..., description="What this trial sets, over the sweep's job.")
+    group_id: str | None = Field(..., description="The group of seeds that trains it (GET /groups/{id}); null "
+                                                   "when the agent refused its hyperparameters.")
+    state: Literal["running", "complete", "pruned", "failed"]
+    error: str | None = Field(None, description="Why the agent refused the trial's hyperparameters.")
+    objective: float | None = Field(..., description="The sweep's objective over the trial's seeds (complete only).")
+    last_intermediate: float | None = Field(..., description="The aggregate at its latest evaluation so far.")
+    evaluations: int
+    created_at: datetime
+    finished_at: datetime | None
+
+
+class SweepPublic(BaseModel):
+    id: str
+    name: str | None
+    status: Literal["running", "finished", "cancelled"]
+    created_at: datetime
+    finished_at: datetime | None
+    request: dict[str, Any] = Field(..., description="The sweep as submitted, defaults filled in.")
+    trial_counts: dict[str, int]
+    trials: list[TrialPublic] = Field(..., description="Complete trials best first, then running, pruned, failed.")
+    best: TrialPublic | None
+
+
+class SweepsPublic(BaseModel):
+    data: list[SweepPublic]
+    next_cursor: str | None

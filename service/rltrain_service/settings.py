@@ -79,6 +79,11 @@ class Settings(BaseSettings):
     max_active_jobs_per_user: int = Field(100, ge=1, description="Queued, running and paused jobs per user.")
     max_submissions_per_minute: int = Field(120, ge=1, description="POST /jobs per user per minute (then 429).")
     max_eval_episodes: int = Field(100, ge=1, description="Episodes per evaluation.")
+    max_group_seeds: int = Field(100, ge=1, description="Seeds (jobs) in one group.")
+    max_sweep_trials: int = Field(500, ge=1, description="Trials in one sweep.")
+    sweep_interval: float = Field(1.0, gt=0, description="Seconds between the API's passes over running sweeps.")
+    run_sweeps: bool = Field(
+        True, description="Run the sweep scheduler in this API process (exactly one API process should).")
     max_job_memory_bytes: int = Field(
         2 * 2**30, ge=2**20,
         description="Estimated memory of a job's worker process (buffers, rollouts, checkpoint copies and the "

@@ -11,9 +11,9 @@ Adding a job option is one field here (plus a migration when the queue must quer
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 
 class StrictModel(BaseModel):
@@ -82,3 +82,106 @@ class JobSpec(JobOptions):
     solved_return: float | None = Field(
         None, description="The env's 'solved' threshold (CartPole-v1: 475), used when stop_on_eval_return is null."
     )
+
+
+class GroupCreate(StrictModel):
+    """One job spec trained once per seed (the body of ``POST /groups``): give ``seeds``, or ``n_seeds``
+    for seeds 0 to n-1. The spec's own ``seed`` stays unset."""
+
+    job: JobCreate
+    seeds: list[int] | None = Field(None, min_length=1, description="The seeds, one job each; distinct.")
+    n_seeds: int | None = Field(None, ge=1, description="Instead of seeds: seeds 0, 1, ..., n_seeds - 1.")
+
+    def seed_list(self) -> list[int]:
+        if self.seeds is not None:
+            return list(self.seeds)
+        return list(range(self.n_seeds or 0))
+
+
+#: What ``POST /jobs/{id}/clone`` may change: every JobCreate field but the agent and the env (the clone of
+#: a job on another env would carry hyperparameters tuned for the first). Built from JobCreate, so a new
+#: job option is a clone override too.
+CLONE_KEEPS = frozenset({"agent", "env"})
+
+
+def _overrides_model() -> type[StrictModel]:
+    fields: dict[str, Any] = {}
+    for name, field in JobCreate.model_fields.items():
+        if name not in CLONE_KEEPS:
+            annotation: Any = field.annotation
+            fields[name] = (annotation | None, None)
+    model: type[StrictModel] = create_model("JobOverrides", __base__=StrictModel, **fields)
+    model.__doc__ = ("Overrides for a clone: any JobCreate field but agent and env. hyperparameters, env_kwargs, "
+                     "eval and checkpoint are merged key by key over the original's; the rest replace it. "
+                     "Without a seed the clone keeps the original's.")
+    return model
+
+
+if TYPE_CHECKING:
+    JobOverrides = StrictModel
+else:
+    JobOverrides = _overrides_model()
+
+
+class FloatRange(StrictModel):
+    type: Literal["float"]
+    low: float
+    high: float
+    log: bool = Field(False, description="Sample on a log scale (low must be above zero).")
+    num: int | None = Field(None, ge=2, le=100, description="grid only: this many values from low to high.")
+
+
+class IntRange(StrictModel):
+    type: Literal["int"]
+    low: int
+    high: int
+    log: bool = Field(False, description="Sample on a log scale (low must be above zero).")
+    num: int | None = Field(None, ge=2, le=100, description="grid only: this many values (default every integer).")
+
+
+class Choice(StrictModel):
+    type: Literal["choice"]
+    choices: list[Any] = Field(..., min_length=1, max_length=100)
+
+
+Dimension = Annotated[FloatRange | IntRange | Choice, Field(discriminator="type")]
+
+
+class Objective(StrictModel):
+    """What a trial is ranked by: ``metric`` of the evaluations, per seed at its ``last`` or ``best``
+    evaluation, aggregated over the trial's seeds."""
+
+    metric: str = Field("eval_return_mean", max_length=64)
+    mode: Literal["max", "min"] = "max"
+    aggregate: Literal["iqm", "mean", "median"] = "iqm"
+    at: Literal["last", "best"] = "last"
+
+
+class PrunerConfig(StrictModel):
+    """``median``: stop a trial whose aggregate at an evaluation is worse than the median of the finished
+    trials' at the same evaluation (Optuna's MedianPruner), after ``n_startup_trials`` finished trials and
+    from evaluation ``n_warmup_evaluations`` on."""
+
+    type: Literal["median", "none"] = "none"
+    n_startup_trials: int = Field(5, ge=0, le=1000)
+    n_warmup_evaluations: int = Field(1, ge=0, le=10_000)
+
+
+class SweepCreate(StrictModel):
+    """A hyperparameter search (the body of ``POST /sweeps``): each trial is a group of ``seeds``."""
+
+    job: JobCreate
+    space: dict[str, Dimension] = Field(..., min_length=1, max_length=20,
+                                        description="Hyperparameter name -> its range or choices.")
+    method: Literal["grid", "random", "tpe"] = "tpe"
+    n_trials: int = Field(..., ge=1, description="Trials to run (a grid: at least its size).")
+    seeds: list[int] | None = Field(None, min_length=1, description="Seeds of every trial; distinct.")
+    n_seeds: int | None = Field(None, ge=1, description="Instead of seeds: seeds 0 to n_seeds - 1.")
+    max_concurrent: int = Field(2, ge=1, le=256, description="Trials running at once.")
+    objective: Objective = Field(default_factory=Objective)
+    pruner: PrunerConfig = Field(default_factory=PrunerConfig)
+    sampler_seed: int = Field(0, ge=0, le=2**32 - 1, description="Seeds the random and TPE samplers.")
+    name: str | None = Field(None, max_length=200)
+
+    def group_request(self) -> GroupCreate:
+        return GroupCreate(job=self.job, seeds=self.seeds, n_seeds=self.n_seeds)

@@ -15,6 +15,7 @@ from rltrain_service.agents.base import Agent, TrainingContext, TrainingHooks, T
 from rltrain_service.agents.common import evaluate_policy
 from rltrain_service.agents.registry import get_agent_class
 from rltrain_service.envs.catalog import get_env_entry, make_vec_env
+from rltrain_service.jobs.manifest import job_manifest
 from rltrain_service.spec import JobSpec
 
 # Evaluation starts from its own seeds, far from the training env's, so the two never share episodes.
@@ -29,6 +30,15 @@ def library_versions() -> dict[str, str]:
         "torch": torch.__version__,
         "gymnasium": gym.__version__,
     }
+
+
+#: Where jobs train: CPU only until GPU placement comes (a job's manifest records it).
+DEVICE = "cpu"
+
+
+def runtime() -> dict[str, Any]:
+    """What this process trains with: the part of a job's manifest that its spec does not hold."""
+    return {"versions": library_versions(), "device": DEVICE}
 
 
 def seed_everything(seed: int) -> None:
@@ -63,6 +73,7 @@ def checkpoint_metadata(config: JobSpec, policy_spec: dict[str, Any],
         "eval_return": eval_return,
         "policy": policy_spec,
         "versions": library_versions(),
+        "manifest": job_manifest(config.model_dump(mode="json"), runtime()),
     }
 
 

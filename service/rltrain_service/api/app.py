@@ -15,12 +15,13 @@ from rltrain_service.api.key_watch import KeyWatch
 from rltrain_service.api.openapi import COMMON, install_offline_docs, install_openapi, operation_id
 from rltrain_service.api.policy_cache import PolicyCache
 from rltrain_service.api.ratelimit import SubmissionLimiter
-from rltrain_service.api.routes import catalog, checkpoints, events, jobs
+from rltrain_service.api.routes import catalog, checkpoints, events, exports, groups, jobs, sweeps
 from rltrain_service.db.engine import Database
 from rltrain_service.db.health import check_database
 from rltrain_service.event_signal import listener_for
 from rltrain_service.schemas import Health
 from rltrain_service.settings import Settings, load_plugins
+from rltrain_service.sweeps.runner import SweepRunner
 
 API_PREFIX = "/api/v1"
 
@@ -35,6 +36,9 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
         app.state.db = Database(settings.resolved_database_url(), lock_timeout=settings.database_lock_timeout)
         app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
         app.state.key_watch = KeyWatch(app.state.db)
+        # This lifespan's own runner: a second lifespan of the same app (a test harness's) starts its own.
+        sweep_runner = app.state.sweep_runner = SweepRunner(app.state.db, settings, app.state.on_job_queued)
+        sweep_runner.start()
         # Whoever commits a job's events (this process, a local worker, one on another machine) says so
         # through the backend's signal; the feed wakes the job's sockets at once (event_signal.py).
         listener = listener_for(settings.resolved_database_url(), app.state.event_feed.advance)
@@ -48,6 +52,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
                 await listener.stop()
             await app.state.event_feed.close()
             await app.state.key_watch.close()
+            await sweep_runner.close()
             app.state.db.dispose()
 
     app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
@@ -64,7 +69,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     # WebSocket routes, so the events socket checks the key itself, before it sends anything.
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(get_principal), Depends(reject_unknown_query_parameters)],
                     responses=COMMON)
-    for module in (jobs, checkpoints, catalog):
+    for module in (jobs, checkpoints, groups, sweeps, exports, catalog):
         api.include_router(module.router)
     app.include_router(api)
     app.include_router(events.router, prefix=API_PREFIX)

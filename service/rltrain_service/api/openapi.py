@@ -20,7 +20,7 @@ from rltrain_service.settings import Settings
 DESCRIPTIONS = {
     400: "The body could not be parsed (not UTF-8, or not a body at all).",
     401: "No API key, or an invalid or revoked one (`Authorization: Bearer <key>`).",
-    404: "No such job or checkpoint (another user's job is 404 too).",
+    404: "No such job, group or checkpoint (another user's is 404 too).",
     409: "The job's state does not allow this (a finished job, a corrupt or non-tabular checkpoint, an "
          "Idempotency-Key reused with another body).",
     413: "The request body is larger than the server accepts.",

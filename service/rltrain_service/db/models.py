@@ -105,13 +105,85 @@ class Job(Base):
     last_write_id: Mapped[str | None] = mapped_column(String(32))
     # Where the latest attempt resumed from (worker/attempt.py); None for a job that never resumed.
     last_resume: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    # Where the latest attempt trains (library versions, device), written by the worker that claims it:
+    # with the spec, the job's manifest (jobs/views.job_manifest). None until a worker claims it.
+    runtime: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    # Why a cancel was asked for, when not by its owner (``pruned`` by a sweep): the cancelled job's error code.
+    cancel_reason: Mapped[str | None] = mapped_column(String(64))
+    # The group the job is one seed of (groups/store.py); None for a job submitted alone.
+    group_id: Mapped[str | None] = mapped_column(ForeignKey("groups.id", ondelete="SET NULL"))
 
     __table_args__ = (
         Index("ix_jobs_queue", "status", "priority", "pk"),
         Index("ix_jobs_owner", "owner", "pk"),
         Index("ix_jobs_owner_status", "owner", "status"),
         Index("uq_jobs_owner_idempotency_key", "owner", "idempotency_key", unique=True),
+        Index("ix_jobs_group", "group_id"),
     )
+
+
+class Group(Base):
+    """Jobs that differ only in their seed (``POST /groups``): one row, and ``jobs.group_id`` on each."""
+
+    __tablename__ = "groups"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    id: Mapped[str] = mapped_column(String(40), unique=True)
+    owner: Mapped[str] = mapped_column(String(100))
+    name: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    # The resolved JobSpec every seed shares, without its seed; and the seeds, in the order given.
+    spec: Mapped[dict[str, Any]] = mapped_column(JSON)
+    seeds: Mapped[list[int]] = mapped_column(JSON)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200))
+    request_fingerprint: Mapped[str | None] = mapped_column(String(64))
+
+    __table_args__ = (
+        Index("ix_groups_owner", "owner", "pk"),
+        Index("uq_groups_owner_idempotency_key", "owner", "idempotency_key", unique=True),
+    )
+
+
+class Sweep(Base):
+    """A hyperparameter search (``POST /sweeps``): its request, and one ``sweep_trials`` row per trial."""
+
+    __tablename__ = "sweeps"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    id: Mapped[str] = mapped_column(String(40), unique=True)
+    owner: Mapped[str] = mapped_column(String(100))
+    name: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    # running | finished | cancelled (sweeps/store.py)
+    status: Mapped[str] = mapped_column(String(16))
+    # The SweepCreate as validated; the base job as resolved (every trial's spec starts from it).
+    request: Mapped[dict[str, Any]] = mapped_column(JSON)
+
+    __table_args__ = (Index("ix_sweeps_owner", "owner", "pk"), Index("ix_sweeps_status", "status"))
+
+
+class SweepTrial(Base):
+    """One trial of a sweep: its hyperparameters, the group that trains them, and how it ended."""
+
+    __tablename__ = "sweep_trials"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    sweep_id: Mapped[str] = mapped_column(ForeignKey("sweeps.id", ondelete="CASCADE"))
+    number: Mapped[int] = mapped_column(Integer)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # None for a trial whose sampled hyperparameters the agent refused (state failed, ``error`` says why)
+    group_id: Mapped[str | None] = mapped_column(ForeignKey("groups.id"))
+    # running | complete | pruned | failed
+    state: Mapped[str] = mapped_column(String(16))
+    error: Mapped[str | None] = mapped_column(Text)
+    objective: Mapped[float | None] = mapped_column(Float)
+    # The aggregate at each evaluation so far (index -> value), what the pruner compares
+    intermediate: Mapped[dict[str, float]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+    __table_args__ = (UniqueConstraint("sweep_id", "number", name="uq_sweep_trials_number"),)
 
 
 class Event(Base):

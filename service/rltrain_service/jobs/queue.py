@@ -74,8 +74,10 @@ def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
     return moved
 
 
-def claim_next_job(db: Database, worker_id: str, lease_seconds: float) -> Claim | None:
-    """Take the highest-priority, oldest queued job, or return None when the queue is empty."""
+def claim_next_job(db: Database, worker_id: str, lease_seconds: float,
+                   runtime: dict[str, Any] | None = None) -> Claim | None:
+    """Take the highest-priority, oldest queued job, or return None when the queue is empty. ``runtime``
+    (what this worker trains with: library versions, device) is recorded on the job for its manifest."""
     with db.write() as session:
         job = session.scalars(
             select(Job)
@@ -93,6 +95,8 @@ def claim_next_job(db: Database, worker_id: str, lease_seconds: float) -> Claim 
         job.lease_expires_at = now + timedelta(seconds=lease_seconds)
         job.heartbeat_at = now
         job.started_at = job.started_at or now
+        if runtime is not None:
+            job.runtime = runtime
         change_status(session, job, JobStatus.RUNNING)
         return Claim(job.id, job.lease_token, job.attempts)
 

@@ -45,6 +45,10 @@ ALLOWED_TRANSITIONS: dict[JobStatus, frozenset[JobStatus]] = {
 }
 
 
+#: Why a job was cancelled when not by its owner (``jobs.cancel_reason``): the cancelled job's error.
+CANCEL_REASONS = {"pruned": "cancelled by its sweep: the trial did worse than the median of the finished trials"}
+
+
 class IllegalTransition(Exception):
     def __init__(self, current: str, new: str):
         super().__init__(f"a {current} job cannot become {new}")
@@ -105,6 +109,8 @@ def change_status(session: Session, job: Job, new: JobStatus, *, error_code: str
         job.worker_id = None
     if new == JobStatus.PAUSED or old == JobStatus.PAUSED:
         job.pause_requested = False
+    if new == JobStatus.CANCELLED and error_code is None and job.cancel_reason:
+        error_code, error_message = job.cancel_reason, CANCEL_REASONS.get(job.cancel_reason, job.cancel_reason)
     if new.is_terminal():
         job.finished_at = utcnow()
         job.error_code = error_code

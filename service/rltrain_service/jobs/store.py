@@ -8,14 +8,15 @@ import hashlib
 import logging
 import secrets
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
-from sqlalchemy import func, select
+from sqlalchemy import Select, func, select
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 from rltrain.checkpoint import CheckpointFormatError
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import Checkpoint, Job, utcnow
+from rltrain_service.db.models import Checkpoint, Group, Job, Sweep, utcnow
 from rltrain_service.errors import Conflict, NotFound, RateLimited, ValidationFailed
 from rltrain_service.jobs.checkpoint_store import CorruptCheckpoint, checkpoint_store, read_verified
 from rltrain_service.jobs.events import NewEvent, append_events
@@ -67,6 +68,24 @@ def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None
     )
 
 
+def check_active_limit(db: Database, owner: str, adding: int, max_active: int | None) -> None:
+    """429 when ``adding`` more jobs would take ``owner`` past ``max_active`` queued, running or paused ones."""
+    if max_active is None:
+        return
+    active = active_jobs(db, owner)
+    if active + adding > max_active:
+        what = "a job" if adding == 1 else f"{adding} jobs"
+        raise RateLimited(f"user '{owner}' has {active} queued, running or paused jobs; {what} more would pass "
+                          f"the limit of {max_active}", 30)
+
+
+def add_queued(session: Session, job: Job) -> None:
+    """Insert a new queued job and its first status event."""
+    session.add(job)
+    session.flush()
+    append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+
+
 def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = "local",
                idempotency_key: str | None = None, max_active: int | None = None) -> tuple[Job, bool]:
     """Store a resolved job as queued, with its first status event; returns (job, created).
@@ -74,15 +93,12 @@ def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = 
     Two concurrent requests with one Idempotency-Key meet at the unique index: the loser gets the
     winner's job.
     """
-    if max_active is not None and active_jobs(db, owner) >= max_active:
-        raise RateLimited(f"user '{owner}' already has {max_active} queued, running or paused jobs", 30)
+    check_active_limit(db, owner, 1, max_active)
     job = new_job_row(spec, owner=owner, idempotency_key=idempotency_key,
                       fingerprint_=fingerprint(request) if idempotency_key else None)
     try:
         with db.write() as session:
-            session.add(job)
-            session.flush()
-            append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+            add_queued(session, job)
     except IntegrityError:
         if idempotency_key is None:
             raise
@@ -109,11 +125,11 @@ def _owned_for_update(session, job_id: str, owner: str | None) -> Job:
     return job
 
 
-def _encode_cursor(pk: int) -> str:
+def encode_cursor(pk: int) -> str:
     return base64.urlsafe_b64encode(f"v1:{pk}".encode()).decode().rstrip("=")
 
 
-def _decode_cursor(cursor: str) -> int:
+def decode_cursor(cursor: str) -> int:
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
         version, _, pk = raw.partition(":")
@@ -123,6 +139,19 @@ def _decode_cursor(cursor: str) -> int:
         return value
     except (ValueError, binascii.Error, UnicodeDecodeError):
         raise ValidationFailed.at(["cursor"], "not a cursor this server issued") from None
+
+
+R = TypeVar("R", Job, Group, Sweep)
+
+
+def newest_first(db: Database, model: type[R], query: Select[Any], limit: int,
+                 cursor: str | None) -> tuple[list[R], str | None]:
+    """One page of ``query``'s rows, newest first; ``next_cursor`` continues after the last one returned."""
+    if cursor:
+        query = query.where(model.pk < decode_cursor(cursor))
+    with db.read() as session:
+        rows = list(session.scalars(query.order_by(model.pk.desc()).limit(limit + 1)))
+    return rows[:limit], encode_cursor(rows[limit - 1].pk) if len(rows) > limit else None
 
 
 def list_jobs(db: Database, *, owner: str, status: str | None, agent: str | None, env: str | None,
@@ -135,18 +164,14 @@ def list_jobs(db: Database, *, owner: str, status: str | None, agent: str | None
         query = query.where(Job.agent == agent)
     if env:
         query = query.where(Job.env == env)
-    if cursor:
-        query = query.where(Job.pk < _decode_cursor(cursor))
-    with db.read() as session:
-        jobs = list(session.scalars(query.order_by(Job.pk.desc()).limit(limit + 1)))
-    next_cursor = _encode_cursor(jobs[limit - 1].pk) if len(jobs) > limit else None
-    return jobs[:limit], next_cursor
+    return newest_first(db, Job, query, limit, cursor)
 
 
 def request_cancel(db: Database, job_id: str, owner: str | None = None,
-                   stale_after_seconds: float | None = None) -> Job:
+                   stale_after_seconds: float | None = None, reason: str | None = None) -> Job:
     """Cancel a queued or paused job at once; ask a running job's worker to stop (within about a second).
 
+    ``reason`` (a key of ``status.CANCEL_REASONS``, such as ``pruned``) becomes the cancelled job's error.
     A running job whose worker stopped heartbeating ``stale_after_seconds`` ago is cancelled at once: its
     lease goes with the status, so the worker, should it come back, can write nothing more (the queue's
     fencing), and no other worker claims it when the lease would have expired.
@@ -155,6 +180,7 @@ def request_cancel(db: Database, job_id: str, owner: str | None = None,
         job = _owned_for_update(session, job_id, owner)
         if JobStatus(job.status).is_terminal():
             raise Conflict(f"job '{job_id}' already {job.status}", detail={"status": job.status})
+        job.cancel_reason = reason or job.cancel_reason
         gone = stale_after_seconds is not None and stale_since(job, stale_after_seconds) is not None
         if job.status in (JobStatus.QUEUED, JobStatus.PAUSED) or gone:
             note = []

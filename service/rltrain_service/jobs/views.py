@@ -6,6 +6,7 @@ from datetime import datetime, timedelta
 from typing import Any
 
 from rltrain_service.db.models import Checkpoint, Job, utcnow
+from rltrain_service.jobs.manifest import job_manifest
 
 
 def job_progress(job: Job) -> dict[str, Any]:
@@ -71,6 +72,8 @@ def job_public(job: Job, stale_after_seconds: float) -> dict[str, Any]:
         "error": job_error(job),
         "stale_since": stale_since(job, stale_after_seconds),
         "last_resume": job.last_resume,
+        "group_id": job.group_id,
+        "manifest": job_manifest(job.spec, job.runtime),
     }
 
 

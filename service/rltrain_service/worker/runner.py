@@ -12,6 +12,7 @@ import socket
 import threading
 from typing import Any
 
+from rltrain_service.agents.trainer import runtime
 from rltrain_service.db.engine import Database
 from rltrain_service.db.faults import is_transient, public_reason
 from rltrain_service.jobs.checkpoint_store import checkpoint_store
@@ -66,7 +67,7 @@ class Worker:
         """Claim and run one job; return False when the queue was empty."""
         for job_id in requeue_expired_leases(self.db, self.settings.max_attempts):
             log.warning("job %s: its worker's lease expired; requeued or failed", job_id)
-        claim = claim_next_job(self.db, self.worker_id, self.settings.lease_seconds)
+        claim = claim_next_job(self.db, self.worker_id, self.settings.lease_seconds, runtime())
         if claim is None:
             return False
         log.info("worker %s runs job %s (attempt %d)", self.worker_id, claim.job_id, claim.attempt)

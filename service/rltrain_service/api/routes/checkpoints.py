@@ -8,6 +8,7 @@ import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 from gymnasium import spaces
 
+from rltrain.checkpoint import CheckpointFile, read_checkpoint
 from rltrain.policy import Policy
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.api.openapi import WITH_BODY, errors
@@ -17,6 +18,7 @@ from rltrain_service.db.models import Checkpoint
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.envs.gridworld import ACTION_NAMES
 from rltrain_service.errors import Conflict, ValidationFailed
+from rltrain_service.exports.onnx_policy import policy_onnx
 from rltrain_service.jobs import store
 from rltrain_service.jobs.views import checkpoint_public
 from rltrain_service.schemas import CheckpointsPublic, PolicyTable, PredictRequest, PredictResponse
@@ -112,3 +114,27 @@ def tabular_policy(job_id: str, db: DatabaseDep, principal: PrincipalDep, reques
                  for c in range(size)] for r in range(size)]
     return {"checkpoint_id": checkpoint_id, "q_values": table.tolist(), "greedy_actions": greedy, "grid": grid}
 
+
+
+@router.get(
+    "/checkpoints/{checkpoint_id}/onnx",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}},
+                     "description": "The checkpoint's deterministic policy as an ONNX model."}, **errors(404, 409)},
+)
+def export_onnx(job_id: str, checkpoint_id: str, db: DatabaseDep, principal: PrincipalDep) -> Response:
+    """The checkpoint's greedy policy as an ONNX model (``best`` / ``latest`` fall back like downloads):
+    input ``observation``, outputs ``action`` and ``values``; spaces and versions in its metadata. A
+    tabular policy answers 409 (its export is ``GET /jobs/{id}/policy``)."""
+    job = store.get_job(db, job_id, principal.user)
+
+    def read(checkpoint: Checkpoint) -> tuple[Checkpoint, CheckpointFile]:
+        return checkpoint, read_checkpoint(store.checkpoint_bytes(db, checkpoint))
+
+    checkpoint, parsed = store.first_intact(store.checkpoint_candidates(db, job_id, checkpoint_id, principal.user),
+                                            read)
+    model = policy_onnx(Policy(parsed.tensors, parsed.metadata), parsed.tensors, job_id=job_id,
+                        checkpoint_id=checkpoint.id, timestep=checkpoint.timestep, env_kwargs=job.spec["env_kwargs"])
+    headers = {"Content-Disposition": f'attachment; filename="{job_id}-{checkpoint.id}.onnx"',
+               "X-Checkpoint-Id": checkpoint.id}
+    return Response(model, media_type="application/octet-stream", headers=headers)

@@ -6,16 +6,21 @@ from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response
+from pydantic import ValidationError
 
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.api.openapi import WITH_BODY, errors
+from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event
+from rltrain_service.errors import describe_pydantic_errors
 from rltrain_service.jobs import store
 from rltrain_service.jobs.events import event_public, events_after, metric_public
+from rltrain_service.jobs.manifest import cloned_request
 from rltrain_service.jobs.resolve import resolve_job
 from rltrain_service.jobs.views import job_public
 from rltrain_service.schemas import EventsPublic, JobPublic, JobsPublic, MetricsPublic
-from rltrain_service.spec import JobCreate
+from rltrain_service.settings import Settings
+from rltrain_service.spec import JobCreate, JobOverrides
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -33,14 +38,38 @@ def create_job(
 ) -> dict[str, Any]:
     """Validate and queue a training job. With an ``Idempotency-Key`` header, a retried request returns
     the job the first one created instead of creating another."""
+    return _submit(spec, db, settings, principal.user, request, response, idempotency_key)
+
+
+@router.post("/{job_id}/clone", status_code=201, response_model=JobPublic,
+             responses={**WITH_BODY, **errors(404, 409, 429)})
+def clone_job(
+    job_id: str, overrides: JobOverrides, db: DatabaseDep, settings: SettingsDep,
+    principal: PrincipalDep, request: Request, response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> dict[str, Any]:
+    """A new job from this one's resolved spec, with overrides (any JobCreate field but agent and env):
+    ``hyperparameters``, ``env_kwargs``, ``eval`` and ``checkpoint`` merge key by key; without a ``seed``
+    the clone keeps the original's, and so trains the same way."""
+    original = store.get_job(db, job_id, principal.user)
+    body = cloned_request(original.spec, overrides.model_dump(mode="json", exclude_unset=True))
+    try:
+        spec = JobCreate.model_validate(body)
+    except ValidationError as exc:
+        raise describe_pydantic_errors(exc.errors(), []) from None
+    return _submit(spec, db, settings, principal.user, request, response, idempotency_key)
+
+
+def _submit(spec: JobCreate, db: Database, settings: Settings, user: str, request: Request, response: Response,
+            idempotency_key: str | None) -> dict[str, Any]:
     if idempotency_key is not None:
-        existing = store.find_idempotent(db, principal.user, idempotency_key, spec)
+        existing = store.find_idempotent(db, user, idempotency_key, spec)
         if existing is not None:
             response.headers["Location"] = f"/api/v1/jobs/{existing.id}"
             response.headers["Idempotent-Replayed"] = "true"
             return job_public(existing, settings.stale_after_seconds)
-    with request.app.state.submission_limiter.admit(principal.user) as slot:
-        job, created = store.create_job(db, spec, resolve_job(spec, settings), owner=principal.user,
+    with request.app.state.submission_limiter.admit(user) as slot:
+        job, created = store.create_job(db, spec, resolve_job(spec, settings), owner=user,
                                         idempotency_key=idempotency_key,
                                         max_active=settings.max_active_jobs_per_user)
         if not created:

@@ -1,0 +1,1 @@
+"""What leaves the service besides checkpoints: metric tables, TensorBoard logs, ONNX policies."""
