@@ -154,3 +154,10 @@ def test_a_sampled_combination_the_agent_refuses_is_a_failed_trial_that_says_why
     assert trials[0]["group_id"] is None and "n_envs * n_steps may be at most" in trials[0]["error"]
     assert trials[1]["hyperparameters"] == {"n_envs": 1024, "n_steps": 32} and trials[1]["group_id"]
     api.post(f"/api/v1/sweeps/{created.json()['id']}/cancel").raise_for_status()
+
+
+def test_a_grid_smaller_than_the_budget_runs_once_and_the_sweep_ends(api, app, settings):
+    body = sweep_body(space={"learning_rate": {"type": "choice", "choices": [0.1, 0.3]}}, n_trials=5, seeds=[0])
+    sweep = run_sweep(api, app, settings, api.post("/api/v1/sweeps", json=body).json()["id"])
+    assert sweep["status"] == "finished" and sweep["trial_counts"]["complete"] == 2
+    assert sorted(t["hyperparameters"]["learning_rate"] for t in sweep["trials"]) == [0.1, 0.3]

@@ -195,7 +195,8 @@ def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Call
         if trial.state == "running":
             follow_trial(db, settings, request, trials, trial)
     running = sum(t.state == "running" for t in trials)
-    while running < request.max_concurrent and len(trials) < request.n_trials:
+    planned = space.planned_trials(request)
+    while running < request.max_concurrent and len(trials) < planned:
         params = next_params(request, trials)
         try:
             trials.append(start_trial(db, settings, sweep, request, len(trials), params))
@@ -207,7 +208,7 @@ def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Call
             continue
         running += 1
         on_job_queued()
-    if len(trials) >= request.n_trials and running == 0:
+    if len(trials) >= planned and running == 0:
         with db.write() as session:
             session.execute(update(Sweep).where(Sweep.id == sweep_id, Sweep.status == RUNNING)
                             .values(status=FINISHED, finished_at=utcnow()))

@@ -103,6 +103,13 @@ def _grid(dimension: Dimension) -> list[Any]:
     return sorted({int(round(v)) for v in points})
 
 
+def planned_trials(request: SweepCreate) -> int:
+    """How many trials the sweep runs: ``n_trials``, or a smaller grid once."""
+    if request.method != "grid":
+        return request.n_trials
+    return min(request.n_trials, math.prod(len(values) for values in grid_values(request).values()))
+
+
 def grid_point(request: SweepCreate, number: int) -> dict[str, Any]:
     """The ``number``-th point of the grid (the last hyperparameter varies fastest)."""
     values = grid_values(request)
