@@ -110,6 +110,7 @@ def test_sweep_input_errors_name_the_field_and_create_nothing(api, settings):
         (sweep_body(seeds=[1, 1]), "seeds"),
         (sweep_body(pruner={"type": "median"}, job={**GRIDWORLD, "eval": {"every_timesteps": None}}), "pruner.type"),
         (sweep_body(max_concurrent=settings.max_active_jobs_per_user), "max_concurrent"),
+        (sweep_body(name="a\nb"), "name"),
     ]
     for body, field in bad:
         response = api.post("/api/v1/sweeps", json=body)
@@ -157,7 +158,8 @@ def test_a_sampled_combination_the_agent_refuses_is_a_failed_trial_that_says_why
 
 
 def test_a_grid_smaller_than_the_budget_runs_once_and_the_sweep_ends(api, app, settings):
-    body = sweep_body(space={"learning_rate": {"type": "choice", "choices": [0.1, 0.3]}}, n_trials=5, seeds=[0])
+    body = sweep_body(space={"learning_rate": {"type": "choice", "choices": [0.1, 0.3]}}, n_trials=5, seeds=[0],
+                      name="x" * 200)  # the longest name: its trials' job names still fit
     sweep = run_sweep(api, app, settings, api.post("/api/v1/sweeps", json=body).json()["id"])
     assert sweep["status"] == "finished" and sweep["trial_counts"]["complete"] == 2
     assert sorted(t["hyperparameters"]["learning_rate"] for t in sweep["trials"]) == [0.1, 0.3]

@@ -26,6 +26,8 @@ OBJECTIVE_METRICS = ("eval_return_mean", "eval_return_std", "eval_length_mean")
 
 def check_sweep(request: SweepCreate, settings: Settings) -> None:
     """422 naming the field for anything wrong with the sweep, before anything is created."""
+    if request.name is not None and any(ord(ch) < 32 for ch in request.name):
+        raise ValidationFailed.at(["name"], "at most 200 printable characters")
     if request.n_trials > settings.max_sweep_trials:
         raise ValidationFailed.at(["n_trials"], f"at most {settings.max_sweep_trials} trials in a sweep")
     if request.objective.metric not in OBJECTIVE_METRICS:
