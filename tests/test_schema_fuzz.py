@@ -64,10 +64,10 @@ def test_every_operation_passes_every_check(case, auth):
 def test_stateful_links_pass_every_check(auth):
     class Workflow(schema.as_state_machine()):  # type: ignore[misc]
         def setup(self):
-            # Every run starts from an empty queue, so a replayed run meets the state it was drawn in.
+            # Every run starts from an empty queue and no sweep, so a replayed run meets the state it was drawn in.
             db = Database(DATABASE_URL)
             with db.write() as session:
-                for table in ("events", "checkpoint_blobs", "checkpoints", "jobs"):
+                for table in ("sweep_trials", "sweeps", "events", "checkpoint_blobs", "checkpoints", "jobs", "groups"):
                     session.execute(text(f"DELETE FROM {table}"))
             db.dispose()
 

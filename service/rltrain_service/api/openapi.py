@@ -42,10 +42,12 @@ COMMON = errors(401, 422, 503)
 #: What an operation with a JSON body can answer as well.
 WITH_BODY = errors(400, 413, 415)
 
-# Operations reachable from a job just created (POST /jobs answers with its id): OpenAPI links, which
-# clients and stateful fuzzers (schemathesis) follow.
-JOB_LINKS = ("get_job", "cancel_job", "pause_job", "resume_job", "get_metrics", "get_events", "list_checkpoints",
-             "tabular_policy")
+# Operations reachable from a job, group or sweep just created (the POST answers with its id): OpenAPI
+# links, which clients and stateful fuzzers (schemathesis) follow.
+JOB_LINKS = ("get_job", "cancel_job", "pause_job", "resume_job", "clone_job", "get_metrics", "get_events",
+             "list_checkpoints", "tabular_policy", "export_metrics_csv", "export_metrics_jsonl")
+GROUP_LINKS = ("get_group", "cancel_group", "pause_group", "resume_group", "export_group_curves_csv")
+SWEEP_LINKS = ("get_sweep", "cancel_sweep")
 
 
 def operation_id(route: Any) -> str:
@@ -89,10 +91,12 @@ def _describe_catalogues_and_limits(schema: dict[str, Any], settings: Settings) 
 def _link_job_operations(schema: dict[str, Any]) -> None:
     by_id = {op["operationId"]: (path, op) for path, item in schema["paths"].items() for op in item.values()
              if isinstance(op, dict) and "operationId" in op}
-    _, create = by_id["create_job"]
-    links = {name: {"operationId": name, "parameters": {"job_id": "$response.body#/id"}}
-             for name in JOB_LINKS if name in by_id}
-    create["responses"]["201"]["links"] = links
+    for creator, parameter, names in (("create_job", "job_id", JOB_LINKS), ("create_group", "group_id", GROUP_LINKS),
+                                      ("create_sweep", "sweep_id", SWEEP_LINKS)):
+        _, create = by_id[creator]
+        create["responses"]["201"]["links"] = {
+            name: {"operationId": name, "parameters": {parameter: "$response.body#/id"}}
+            for name in names if name in by_id}
 
 
 def install_offline_docs(app: FastAPI) -> None:
