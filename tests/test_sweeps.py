@@ -163,3 +163,14 @@ def test_a_grid_smaller_than_the_budget_runs_once_and_the_sweep_ends(api, app, s
     sweep = run_sweep(api, app, settings, api.post("/api/v1/sweeps", json=body).json()["id"])
     assert sweep["status"] == "finished" and sweep["trial_counts"]["complete"] == 2
     assert sorted(t["hyperparameters"]["learning_rate"] for t in sweep["trials"]) == [0.1, 0.3]
+
+
+def test_a_retried_sweep_submission_with_its_idempotency_key_creates_nothing_more(api, app, settings):
+    body = sweep_body()
+    first = api.post("/api/v1/sweeps", json=body, headers={"Idempotency-Key": "s-1"})
+    again = api.post("/api/v1/sweeps", json=body, headers={"Idempotency-Key": "s-1"})
+    assert first.status_code == again.status_code == 201 and again.headers["idempotent-replayed"] == "true"
+    assert again.json()["id"] == first.json()["id"]
+    other = api.post("/api/v1/sweeps", json={**body, "n_trials": 7}, headers={"Idempotency-Key": "s-1"})
+    assert other.status_code == 409
+    assert len(api.get("/api/v1/sweeps").json()["data"]) == 1

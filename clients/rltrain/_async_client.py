@@ -160,7 +160,7 @@ class AsyncClient:
     async def submit_sweep(self, *, job: dict[str, Any], space: dict[str, Any], n_trials: int, method: str = "tpe",
                      seeds: list[int] | None = None, n_seeds: int | None = None, max_concurrent: int = 2,
                      objective: dict[str, Any] | None = None, pruner: dict[str, Any] | None = None,
-                     sampler_seed: int = 0, name: str | None = None) -> Sweep:
+                     sampler_seed: int = 0, name: str | None = None, idempotency_key: str | None = None) -> Sweep:
         """Start a hyperparameter search over ``space`` (name -> ``{"type": "float" | "int", "low", "high",
         "log"}`` or ``{"type": "choice", "choices": [...]}``); each trial trains ``job`` (submit() fields
         without seed) with its hyperparameters on ``seeds`` (or seeds 0 to ``n_seeds`` - 1)."""
@@ -168,7 +168,7 @@ class AsyncClient:
                                 "max_concurrent": max_concurrent, "sampler_seed": sampler_seed}
         extra = {"seeds": seeds, "n_seeds": n_seeds, "objective": objective, "pruner": pruner, "name": name}
         body.update({k: v for k, v in extra.items() if v is not None})
-        return await self._drive(_core.submit_sweep(self.settings, body))
+        return await self._drive(_core.submit_sweep(self.settings, body, idempotency_key))
 
     async def sweep(self, sweep_id: str) -> Sweep:
         """A sweep: its trials ranked by objective, and the best so far."""

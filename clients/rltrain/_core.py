@@ -230,8 +230,9 @@ def export(s: Settings, path: str, params: dict[str, Any] | None = None) -> Flow
     return response.content
 
 
-def submit_sweep(s: Settings, body: dict[str, Any]) -> Flow[Sweep]:
-    return (yield from _json(s, "POST", "/sweeps", Sweep.model_validate, json=body, retry=False))
+def submit_sweep(s: Settings, body: dict[str, Any], idempotency_key: str | None) -> Flow[Sweep]:
+    headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+    return (yield from _json(s, "POST", "/sweeps", Sweep.model_validate, json=body, headers=headers, retry=True))
 
 
 def get_sweep(s: Settings, sweep_id: str) -> Flow[Sweep]:

@@ -1,6 +1,7 @@
 """hyperparameter sweeps and their trials; why a job was cancelled
 
-``sweeps``: one row per ``POST /sweeps`` (owner, status, the validated request). ``sweep_trials``: one row
+``sweeps``: one row per ``POST /sweeps`` (owner, status, the validated request, an optional
+Idempotency-Key). ``sweep_trials``: one row
 per trial (its number, hyperparameters, the group of seeds that trains them, its state, objective and
 the aggregate at each evaluation; a trial whose sampled hyperparameters the agent refused has no group
 and says why). ``jobs.cancel_reason``: a cancel asked for by something other than the
@@ -35,7 +36,10 @@ def upgrade() -> None:
         sa.Column("finished_at", sa.DateTime(timezone=True)),
         sa.Column("status", sa.String(16), nullable=False),
         sa.Column("request", sa.JSON(), nullable=False),
+        sa.Column("idempotency_key", sa.String(200)),
+        sa.Column("request_fingerprint", sa.String(64)),
     )
+    op.create_index("uq_sweeps_owner_idempotency_key", "sweeps", ["owner", "idempotency_key"], unique=True)
     op.create_index("ix_sweeps_owner", "sweeps", ["owner", "pk"])
     op.create_index("ix_sweeps_status", "sweeps", ["status"])
     op.create_table(
@@ -61,6 +65,7 @@ def downgrade() -> None:
     with op.batch_alter_table("jobs") as batch:
         batch.drop_column("cancel_reason")
     op.drop_table("sweep_trials")
+    op.drop_index("uq_sweeps_owner_idempotency_key", table_name="sweeps")
     op.drop_index("ix_sweeps_status", table_name="sweeps")
     op.drop_index("ix_sweeps_owner", table_name="sweeps")
     op.drop_table("sweeps")

@@ -157,10 +157,13 @@ class Sweep(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     # running | finished | cancelled (sweeps/store.py)
     status: Mapped[str] = mapped_column(String(16))
-    # The SweepCreate as validated; the base job as resolved (every trial's spec starts from it).
+    # The SweepCreate as validated (every trial's job starts from its ``job``).
     request: Mapped[dict[str, Any]] = mapped_column(JSON)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200))
+    request_fingerprint: Mapped[str | None] = mapped_column(String(64))
 
-    __table_args__ = (Index("ix_sweeps_owner", "owner", "pk"), Index("ix_sweeps_status", "status"))
+    __table_args__ = (Index("ix_sweeps_owner", "owner", "pk"), Index("ix_sweeps_status", "status"),
+                      Index("uq_sweeps_owner_idempotency_key", "owner", "idempotency_key", unique=True))
 
 
 class SweepTrial(Base):

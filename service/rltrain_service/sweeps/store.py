@@ -6,7 +6,10 @@ its group of seeds.
 
 from __future__ import annotations
 
+import hashlib
+
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Sweep, SweepTrial, utcnow
@@ -19,11 +22,37 @@ from rltrain_service.spec import SweepCreate
 RUNNING, FINISHED, CANCELLED = "running", "finished", "cancelled"
 
 
-def create_sweep(db: Database, request: SweepCreate, owner: str) -> Sweep:
+def fingerprint(request: SweepCreate) -> str:
+    return hashlib.sha256(request.model_dump_json().encode()).hexdigest()
+
+
+def create_sweep(db: Database, request: SweepCreate, owner: str,
+                 idempotency_key: str | None = None) -> tuple[Sweep, bool]:
+    """Store a new running sweep; returns (sweep, created). A retry with the same Idempotency-Key gets the
+    sweep the first request created (409 if its body differs)."""
+    if idempotency_key is not None:
+        existing = find_idempotent(db, owner, idempotency_key, request)
+        if existing is not None:
+            return existing, False
     sweep = Sweep(id=job_store.new_id("swp"), owner=owner, name=request.name, created_at=utcnow(), status=RUNNING,
-                  request=request.model_dump(mode="json"))
-    with db.write() as session:
-        session.add(sweep)
+                  request=request.model_dump(mode="json"), idempotency_key=idempotency_key,
+                  request_fingerprint=fingerprint(request) if idempotency_key else None)
+    try:
+        with db.write() as session:
+            session.add(sweep)
+    except IntegrityError:
+        existing = find_idempotent(db, owner, idempotency_key, request) if idempotency_key else None
+        if existing is None:
+            raise
+        return existing, False
+    return sweep, True
+
+
+def find_idempotent(db: Database, owner: str, key: str, request: SweepCreate) -> Sweep | None:
+    with db.read() as session:
+        sweep = session.scalar(select(Sweep).where(Sweep.owner == owner, Sweep.idempotency_key == key))
+    if sweep is not None and sweep.request_fingerprint != fingerprint(request):
+        raise Conflict("this Idempotency-Key was already used with a different request", detail={"sweep_id": sweep.id})
     return sweep
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.api.openapi import WITH_BODY, errors
@@ -19,9 +19,10 @@ from rltrain_service.sweeps.view import sweep_public
 router = APIRouter(prefix="/sweeps", tags=["sweeps"])
 
 
-@router.post("", status_code=201, response_model=SweepPublic, responses={**WITH_BODY, **errors(429)})
+@router.post("", status_code=201, response_model=SweepPublic, responses={**WITH_BODY, **errors(409, 429)})
 def create_sweep(body: SweepCreate, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep,
-                 request: Request, response: Response) -> dict[str, Any]:
+                 request: Request, response: Response,
+                 idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict[str, Any]:
     """Start a sweep: the space is checked against the agent's hyperparameters first (422 naming the
     field), then trials start, at most ``max_concurrent`` at a time, each a group of ``seeds``."""
     resolve_group(body.group_request(), settings)  # the seeds and the job, as each trial will submit them
@@ -31,10 +32,15 @@ def create_sweep(body: SweepCreate, db: DatabaseDep, settings: SettingsDep, prin
         raise ValidationFailed.at(["max_concurrent"], f"{body.max_concurrent} trials of {seeds} seeds at once pass "
                                                       f"the limit of {settings.max_active_jobs_per_user} active jobs "
                                                       "per user")
-    with request.app.state.submission_limiter.admit(principal.user):
-        sweep = store.create_sweep(db, body, principal.user)
-    request.app.state.sweep_runner.wake()
+    with request.app.state.submission_limiter.admit(principal.user) as slot:
+        sweep, created = store.create_sweep(db, body, principal.user, idempotency_key)
+        if not created:
+            slot.give_back()
     response.headers["Location"] = f"/api/v1/sweeps/{sweep.id}"
+    if not created:
+        response.headers["Idempotent-Replayed"] = "true"
+        return sweep_public(sweep, store.sweep_trials(db, sweep.id))
+    request.app.state.sweep_runner.wake()
     return sweep_public(sweep, [])
 
 
