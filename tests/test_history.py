@@ -100,9 +100,11 @@ def test_a_resumed_jobs_history_reads_as_one_run(api, db, settings):
     deadline = time.monotonic() + 60
     while True:
         with db.write() as session:
+            # The job's row first, locked: every write of the attempt (a checkpoint included) updates it,
+            # so on PostgreSQL too none can commit between this read and the lease being taken.
+            row = session.scalars(select(Job).where(Job.id == job_id).with_for_update()).one()
             checkpoints = session.scalars(select(Event.seq).where(Event.job_id == job_id,
                                                                    Event.type == "checkpoint")).all()
-            row = session.scalar(select(Job).where(Job.id == job_id))
             if checkpoints and row.last_seq > max(checkpoints) + 20:
                 row.lease_token = "stolen"
                 break
