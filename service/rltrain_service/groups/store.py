@@ -6,7 +6,6 @@ resume, events) with ``group_id`` set; the group's status is the count of its jo
 
 from __future__ import annotations
 
-import hashlib
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
@@ -26,10 +25,6 @@ from rltrain_service.spec import GroupCreate, JobSpec
 STATES = ("running", "queued", "paused", "finished")
 
 
-def fingerprint(request: GroupCreate) -> str:
-    return hashlib.sha256(request.model_dump_json().encode()).hexdigest()
-
-
 def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, owner: str,
                  idempotency_key: str | None = None, max_active: int | None = None,
                  also: Callable[[Session, Group], None] | None = None) -> tuple[Group, list[Job], bool]:
@@ -45,7 +40,7 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
     shared.pop("seed")
     group = Group(id=job_store.new_id("grp"), owner=owner, name=request.job.name, created_at=utcnow(), spec=shared,
                   seeds=[spec.seed for spec in specs], idempotency_key=idempotency_key,
-                  request_fingerprint=fingerprint(request) if idempotency_key else None)
+                  request_fingerprint=job_store.fingerprint(request) if idempotency_key else None)
     jobs = [job_store.new_job_row(spec, owner=owner) for spec in specs]
     try:
         with db.write() as session:
@@ -67,11 +62,7 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
 
 
 def find_idempotent(db: Database, owner: str, key: str, request: GroupCreate) -> Group | None:
-    with db.read() as session:
-        group = session.scalar(select(Group).where(Group.owner == owner, Group.idempotency_key == key))
-    if group is not None and group.request_fingerprint != fingerprint(request):
-        raise Conflict("this Idempotency-Key was already used with a different request", detail={"group_id": group.id})
-    return group
+    return job_store.find_idempotent_row(db, Group, owner, key, request)
 
 
 def get_group(db: Database, group_id: str, owner: str | None = None) -> Group:

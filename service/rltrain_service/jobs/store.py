@@ -10,6 +10,7 @@ import secrets
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+from pydantic import BaseModel
 from sqlalchemy import Select, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -31,23 +32,28 @@ def new_id(prefix: str) -> str:
     return f"{prefix}_{secrets.token_hex(8)}"
 
 
-def fingerprint(spec: JobCreate) -> str:
+def fingerprint(request: BaseModel) -> str:
     """What identifies a request for idempotency: its validated body, defaults included."""
-    return hashlib.sha256(spec.model_dump_json().encode()).hexdigest()
+    return hashlib.sha256(request.model_dump_json().encode()).hexdigest()
 
 
-def _same_request(job: Job, spec: JobCreate) -> Job:
-    if job.request_fingerprint != fingerprint(spec):
+Keyed = TypeVar("Keyed", Job, Group, Sweep)
+
+
+def find_idempotent_row(db: Database, model: type[Keyed], owner: str, key: str, request: BaseModel) -> Keyed | None:
+    """The job, group or sweep an earlier request with this Idempotency-Key created, or None; 409 when that
+    request's body was another."""
+    with db.read() as session:
+        row = session.scalar(select(model).where(model.owner == owner, model.idempotency_key == key))
+    if row is not None and row.request_fingerprint != fingerprint(request):
         raise Conflict("this Idempotency-Key was already used with a different request",
-                       detail={"job_id": job.id})
-    return job
+                       detail={f"{model.__tablename__.removesuffix('s')}_id": row.id})
+    return row
 
 
 def find_idempotent(db: Database, owner: str, key: str, spec: JobCreate) -> Job | None:
     """The job an earlier request with this Idempotency-Key created, or None."""
-    with db.read() as session:
-        job = session.scalar(select(Job).where(Job.owner == owner, Job.idempotency_key == key))
-    return None if job is None else _same_request(job, spec)
+    return find_idempotent_row(db, Job, owner, key, spec)
 
 
 def active_jobs(db: Database, owner: str) -> int:

@@ -6,8 +6,6 @@ its group of seeds.
 
 from __future__ import annotations
 
-import hashlib
-
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
@@ -22,10 +20,6 @@ from rltrain_service.spec import SweepCreate
 RUNNING, FINISHED, CANCELLED = "running", "finished", "cancelled"
 
 
-def fingerprint(request: SweepCreate) -> str:
-    return hashlib.sha256(request.model_dump_json().encode()).hexdigest()
-
-
 def create_sweep(db: Database, request: SweepCreate, owner: str,
                  idempotency_key: str | None = None) -> tuple[Sweep, bool]:
     """Store a new running sweep; returns (sweep, created). A retry with the same Idempotency-Key gets the
@@ -36,7 +30,7 @@ def create_sweep(db: Database, request: SweepCreate, owner: str,
             return existing, False
     sweep = Sweep(id=job_store.new_id("swp"), owner=owner, name=request.name, created_at=utcnow(), status=RUNNING,
                   request=request.model_dump(mode="json"), idempotency_key=idempotency_key,
-                  request_fingerprint=fingerprint(request) if idempotency_key else None)
+                  request_fingerprint=job_store.fingerprint(request) if idempotency_key else None)
     try:
         with db.write() as session:
             session.add(sweep)
@@ -49,11 +43,7 @@ def create_sweep(db: Database, request: SweepCreate, owner: str,
 
 
 def find_idempotent(db: Database, owner: str, key: str, request: SweepCreate) -> Sweep | None:
-    with db.read() as session:
-        sweep = session.scalar(select(Sweep).where(Sweep.owner == owner, Sweep.idempotency_key == key))
-    if sweep is not None and sweep.request_fingerprint != fingerprint(request):
-        raise Conflict("this Idempotency-Key was already used with a different request", detail={"sweep_id": sweep.id})
-    return sweep
+    return job_store.find_idempotent_row(db, Sweep, owner, key, request)
 
 
 def get_sweep(db: Database, sweep_id: str, owner: str | None = None) -> Sweep:
