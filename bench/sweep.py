@@ -46,7 +46,7 @@ EVALUATIONS = 10
 EVAL_EPISODES = 5
 
 
-def ours(trials: int, seeds: int, timesteps: int) -> tuple[float, dict]:
+def ours(trials: int, seeds: int, timesteps: int, pack: int = 1) -> tuple[float, dict]:
     from bench.service import KEY
     from rltrain import Client
 
@@ -57,7 +57,7 @@ def ours(trials: int, seeds: int, timesteps: int) -> tuple[float, dict]:
                 job={"agent": "ppo", "env": "CartPole-v1", "total_timesteps": timesteps,
                      "eval": {"every_timesteps": timesteps // EVALUATIONS, "episodes": EVAL_EPISODES}},
                 space=SPACE, n_trials=trials, method="tpe", n_seeds=seeds, max_concurrent=2,
-                pruner={"type": "median", "n_startup_trials": 5, "n_warmup_evaluations": 2})
+                pruner={"type": "median", "n_startup_trials": 5, "n_warmup_evaluations": 2}, pack=pack)
             done = client.wait_sweep(sweep.id, timeout=6 * 3600, poll_interval=1.0)
             wall = time.perf_counter() - started
     return wall, {"counts": done.trial_counts, "best": done.best.objective if done.best else None,
@@ -85,12 +85,14 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=24)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--timesteps", type=int, default=50_000)
+    parser.add_argument("--pack", type=int, default=1, help="Train each trial's seeds packed (1: each alone).")
     parser.add_argument("--skip-zoo", action="store_true")
     args = parser.parse_args()
-    our_wall, result = ours(args.trials, args.seeds, args.timesteps)
+    our_wall, result = ours(args.trials, args.seeds, args.timesteps, args.pack)
     print(f"machine: {machine()}")
     print(f"rltrain: {args.trials} trials x {args.seeds} seeds ({args.trials * args.seeds} runs) of PPO on "
-          f"CartPole-v1, {args.timesteps:,} steps each, TPE + median pruning, 2 workers: {our_wall:.1f} s; "
+          f"CartPole-v1, {args.timesteps:,} steps each, TPE + median pruning, 2 workers, pack {args.pack}: "
+          f"{our_wall:.1f} s; "
           f"trials {result['counts']}; best IQM over seeds of the last evaluation: {result['best']}")
     print(f"  best hyperparameters: {result['best_params']}")
     if args.skip_zoo:

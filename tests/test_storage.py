@@ -31,7 +31,7 @@ def test_schema_comes_from_alembic_at_head(db):
     tables = set(inspect(db.engine).get_table_names())
     assert {"jobs", "events", "checkpoints", "api_keys", "alembic_version"} <= tables
     with db.read() as session:
-        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0007"
+        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0008"
 
 
 def test_sqlite_runs_with_wal_busy_timeout_and_foreign_keys(tmp_path):

@@ -95,11 +95,12 @@ class Client:
         """
         return self._drive(_core.submit(self.settings, dict(fields), idempotency_key))
 
-    def submit_group(self, *, seeds: list[int] | None = None, n_seeds: int | None = None,
+    def submit_group(self, *, seeds: list[int] | None = None, n_seeds: int | None = None, pack: int = 1,
                      idempotency_key: str | None = None, **fields: Unpack[JobFields]) -> Group:
         """Submit one job spec once per seed (``seeds``, or ``n_seeds`` for seeds 0 to n-1); takes the
-        fields of ``submit()`` except ``seed``. All the jobs are created or none."""
-        return self._drive(_core.submit_group(self.settings, dict(fields), seeds, n_seeds, idempotency_key))
+        fields of ``submit()`` except ``seed``. All the jobs are created or none. ``pack``: train up to
+        that many seeds together in one worker process as one batched model (PPO)."""
+        return self._drive(_core.submit_group(self.settings, dict(fields), seeds, n_seeds, idempotency_key, pack))
 
     def group(self, group_id: str, *, metrics: list[str] | None = None, kind: str = "eval", points: int = 100,
               min_seed_fraction: float = 0.5) -> Group:
@@ -166,12 +167,16 @@ class Client:
     def submit_sweep(self, *, job: dict[str, Any], space: dict[str, Any], n_trials: int, method: str = "tpe",
                      seeds: list[int] | None = None, n_seeds: int | None = None, max_concurrent: int = 2,
                      objective: dict[str, Any] | None = None, pruner: dict[str, Any] | None = None,
-                     sampler_seed: int = 0, name: str | None = None, idempotency_key: str | None = None) -> Sweep:
+                     sampler_seed: int = 0, name: str | None = None, idempotency_key: str | None = None,
+                     pack: int = 1) -> Sweep:
         """Start a hyperparameter search over ``space`` (name -> ``{"type": "float" | "int", "low", "high",
         "log"}`` or ``{"type": "choice", "choices": [...]}``); each trial trains ``job`` (submit() fields
-        without seed) with its hyperparameters on ``seeds`` (or seeds 0 to ``n_seeds`` - 1)."""
+        without seed) with its hyperparameters on ``seeds`` (or seeds 0 to ``n_seeds`` - 1); ``pack``: up
+        to that many of a trial's seeds train together in one worker process (PPO)."""
         body: dict[str, Any] = {"job": job, "space": space, "n_trials": n_trials, "method": method,
                                 "max_concurrent": max_concurrent, "sampler_seed": sampler_seed}
+        if pack != 1:
+            body["pack"] = pack
         extra = {"seeds": seeds, "n_seeds": n_seeds, "objective": objective, "pruner": pruner, "name": name}
         body.update({k: v for k, v in extra.items() if v is not None})
         return self._drive(_core.submit_sweep(self.settings, body, idempotency_key))

@@ -177,7 +177,7 @@ def submit(s: Settings, fields: dict[str, Any], idempotency_key: str | None) -> 
 
 
 def submit_group(s: Settings, fields: dict[str, Any], seeds: list[int] | None, n_seeds: int | None,
-                 idempotency_key: str | None) -> Flow[Group]:
+                 idempotency_key: str | None, pack: int = 1) -> Flow[Group]:
     """``POST /groups``: the job fields (as ``submit()`` takes them, without ``seed``) once per seed."""
     unknown = set(fields) - set(JobFields.__annotations__)
     if unknown:
@@ -187,6 +187,8 @@ def submit_group(s: Settings, fields: dict[str, Any], seeds: list[int] | None, n
         body["seeds"] = list(seeds)
     if n_seeds is not None:
         body["n_seeds"] = n_seeds
+    if pack != 1:
+        body["pack"] = pack
     headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
     return (yield from _json(s, "POST", "/groups", Group.model_validate, json=body, headers=headers, retry=True))
 

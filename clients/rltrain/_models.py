@@ -252,6 +252,7 @@ class Group(_Model):
     status: dict[str, int]
     state: str  # running | queued | paused | finished
     job: dict[str, Any]
+    pack: int = 1  # up to this many seeds train together in one worker process
     curves: dict[str, Curve | None] | None = None
     final: FinalTable | None = None
 

@@ -433,14 +433,17 @@ def _seed_list(seeds: str | None, n_seeds: int | None) -> tuple[list[int] | None
 @_job_options
 @click.option("--seeds", default=None, help="Comma-separated seeds, one job each: 0,1,2.")
 @click.option("--n-seeds", type=click.IntRange(1), default=None, help="Instead of --seeds: seeds 0 to N-1.")
+@click.option("--pack", type=click.IntRange(1), default=1, show_default=True,
+              help="Train up to this many seeds together in one worker process, as one batched model (PPO).")
 @click.option("--wait", "wait_", is_flag=True, help="Wait until every seed has finished, then show the group.")
 @click.pass_context
-def group_submit(ctx: click.Context, seeds: str | None, n_seeds: int | None, wait_: bool, **options: Any) -> None:
+def group_submit(ctx: click.Context, seeds: str | None, n_seeds: int | None, pack: int, wait_: bool,
+                 **options: Any) -> None:
     """Submit a group: rltrain group submit ppo CartPole-v1 --timesteps 50000 --n-seeds 5 --wait"""
     seed_list, count = _seed_list(seeds, n_seeds)
     client = _client(ctx)
     try:
-        group = client.submit_group(seeds=seed_list, n_seeds=count, **_job_fields(**options))
+        group = client.submit_group(seeds=seed_list, n_seeds=count, pack=pack, **_job_fields(**options))
         console.print(f"submitted group [bold]{group.id}[/bold]: {len(group.job_ids)} jobs, seeds "
                       f"{', '.join(map(str, group.seeds))}")
         if wait_:
@@ -448,7 +451,7 @@ def group_submit(ctx: click.Context, seeds: str | None, n_seeds: int | None, wai
             _print_group(group)
             sys.exit(0 if group.status.get("succeeded") == len(group.job_ids) else 1)
     except RLTrainError as exc:
-        _fail(exc, {**SUBMIT_FLAGS, "n_seeds": "--n-seeds", "seeds": "--seeds"})
+        _fail(exc, {**SUBMIT_FLAGS, "n_seeds": "--n-seeds", "seeds": "--seeds", "pack": "--pack"})
 
 
 def _print_group(group: Group) -> None:
@@ -573,6 +576,8 @@ def sweep_() -> None:
 @click.option("--seeds", default=None, help="Comma-separated seeds of every trial.")
 @click.option("--n-seeds", type=click.IntRange(1), default=None, help="Instead of --seeds: seeds 0 to N-1.")
 @click.option("--max-concurrent", type=click.IntRange(1), default=2, show_default=True)
+@click.option("--pack", type=click.IntRange(1), default=1, show_default=True,
+              help="Train up to this many of a trial's seeds together in one worker process (PPO).")
 @click.option("--objective", "objective_metric", default="eval_return_mean", show_default=True)
 @click.option("--mode", type=click.Choice(["max", "min"]), default="max", show_default=True)
 @click.option("--aggregate", type=click.Choice(["iqm", "mean", "median"]), default="iqm", show_default=True)
@@ -586,8 +591,8 @@ def sweep_() -> None:
 @click.option("--wait", "wait_", is_flag=True, help="Wait until the sweep has finished, then show it.")
 @click.pass_context
 def sweep_submit(ctx: click.Context, space: str, method: str, n_trials: int, seeds: str | None, n_seeds: int | None,
-                 max_concurrent: int, objective_metric: str, mode: str, aggregate: str, at_: str, prune: str,
-                 prune_startup: int, prune_warmup: int, wait_: bool, **options: Any) -> None:
+                 max_concurrent: int, pack: int, objective_metric: str, mode: str, aggregate: str, at_: str,
+                 prune: str, prune_startup: int, prune_warmup: int, wait_: bool, **options: Any) -> None:
     """Submit a sweep: rltrain sweep submit ppo CartPole-v1 --timesteps 50000 --eval-every 5000 --n-seeds 3
     --trials 24 --space '{"learning_rate": {"type": "float", "low": 1e-5, "high": 1e-2, "log": true}}'
     --prune median --wait"""
@@ -601,7 +606,7 @@ def sweep_submit(ctx: click.Context, space: str, method: str, n_trials: int, see
     try:
         sweep = client.submit_sweep(
             job=_job_fields(**options), space=parsed, n_trials=n_trials, method=method, seeds=seed_list,
-            n_seeds=count, max_concurrent=max_concurrent,
+            n_seeds=count, max_concurrent=max_concurrent, pack=pack,
             objective={"metric": objective_metric, "mode": mode, "aggregate": aggregate, "at": at_},
             pruner={"type": prune, "n_startup_trials": prune_startup, "n_warmup_evaluations": prune_warmup})
         console.print(f"submitted sweep [bold]{sweep.id}[/bold]: {n_trials} trials, {method}")
@@ -610,7 +615,7 @@ def sweep_submit(ctx: click.Context, space: str, method: str, n_trials: int, see
             _print_sweep(sweep)
     except RLTrainError as exc:
         _fail(exc, {**SUBMIT_FLAGS, "n_trials": "--trials", "max_concurrent": "--max-concurrent",
-                    "objective.metric": "--objective", "seeds": "--seeds", "n_seeds": "--n-seeds"})
+                    "objective.metric": "--objective", "seeds": "--seeds", "n_seeds": "--n-seeds", "pack": "--pack"})
 
 
 def _print_sweep(sweep: Sweep) -> None:

@@ -57,6 +57,9 @@ class Manifest(BaseModel):
         ..., description="Library versions of the worker that trained the latest attempt (null until claimed).")
     device: str | None = Field(..., description="Where the latest attempt trained (null until claimed).")
     service_version: str
+    packed_with: list[str] = Field([], description=(
+        "The jobs of its packed group (pack > 1) its latest attempt trained with, as one batched model; "
+        "[] when it trained alone."))
 
 
 class JobPublic(JobSpec):
@@ -242,6 +245,7 @@ class GroupPublic(BaseModel):
     state: Literal["running", "queued", "paused", "finished"] = Field(
         ..., description="running if any job runs, else queued if any waits, else paused if any is, else finished.")
     job: dict[str, Any] = Field(..., description="The resolved job spec every seed shares (without its seed).")
+    pack: int = Field(1, description="Up to this many of its seeds train together in one worker process.")
     curves: dict[str, CurvePublic | None] | None = Field(
         None, description="GET /groups/{id} only: per metric its aggregate curve (null: no seed has it yet).")
     final: FinalTable | None = Field(

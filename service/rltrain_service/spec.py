@@ -91,6 +91,9 @@ class GroupCreate(StrictModel):
     job: JobCreate
     seeds: list[int] | None = Field(None, min_length=1, description="The seeds, one job each; distinct.")
     n_seeds: int | None = Field(None, ge=1, description="Instead of seeds: seeds 0, 1, ..., n_seeds - 1.")
+    pack: int = Field(1, ge=1, le=64, description=(
+        "Train up to this many of the seeds together in one worker process, as one batched model (PPO "
+        "only; each seed stays its own job); 1: each seed in its own process."))
 
     def seed_list(self) -> list[int]:
         if self.seeds is not None:
@@ -178,6 +181,8 @@ class SweepCreate(StrictModel):
     seeds: list[int] | None = Field(None, min_length=1, description="Seeds of every trial; distinct.")
     n_seeds: int | None = Field(None, ge=1, description="Instead of seeds: seeds 0 to n_seeds - 1.")
     max_concurrent: int = Field(2, ge=1, le=256, description="Trials running at once.")
+    pack: int = Field(1, ge=1, le=64, description=(
+        "Train up to this many of a trial's seeds together in one worker process (a group's pack; PPO)."))
     objective: Objective = Field(default_factory=Objective)
     pruner: PrunerConfig = Field(default_factory=PrunerConfig)
     sampler_seed: int = Field(0, ge=0, le=2**32 - 1, description="Seeds the random and TPE samplers.")

@@ -56,3 +56,41 @@ def backward(layers: Layers, inputs: list[torch.Tensor], grad_output: torch.Tens
         if i:
             grad = grad.mm(weight)
             grad = grad * (1.0 - x * x) if activation == "tanh" else grad * (x > 0)
+
+
+def forward_packed(layers: Layers, x: torch.Tensor, activation: str) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``forward`` for packed networks (``agents/packed.py``): S networks of one shape, each weight
+    ``(S, out, in)`` and bias ``(S, out)``, on a batch ``(S, n, in)``; seed s's rows see only network s.
+    The same arithmetic as S calls of ``forward``, as one batched matrix product per layer."""
+    inputs = []
+    h = x
+    last = len(layers) - 1
+    for i, (weight, bias) in enumerate(layers):
+        inputs.append(h)
+        if weight.shape[1] == 1:
+            # One output (a critic's value, a one-dimensional action): ``addmm`` takes a matrix-vector
+            # kernel here that sums in another order than the batched product; per seed, it is exact.
+            h = torch.stack([torch.addmm(bias[s], h[s], weight[s].t()) for s in range(weight.shape[0])])
+        else:
+            h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+        if i < last:
+            h = torch.tanh(h) if activation == "tanh" else torch.relu(h)
+    return h, inputs
+
+
+def backward_packed(layers: Layers, inputs: list[torch.Tensor], grad_output: torch.Tensor,
+                    activation: str) -> list[torch.Tensor]:
+    """``backward`` for packed networks: the gradients of every weight and bias, in ``layers`` order
+    (weight, bias, weight, bias, ...), each with the seed dimension first. They are returned rather than
+    set as ``.grad``, for the packed optimizer to take in one flat buffer."""
+    grads: list[torch.Tensor] = []
+    grad = grad_output
+    for i in range(len(layers) - 1, -1, -1):
+        weight, _ = layers[i]
+        x = inputs[i]
+        grads += [grad.sum(1), grad.transpose(1, 2).bmm(x)]
+        if i:
+            grad = grad.bmm(weight)
+            grad = grad * (1.0 - x * x) if activation == "tanh" else grad * (x > 0)
+    grads.reverse()
+    return grads

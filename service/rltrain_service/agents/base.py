@@ -108,6 +108,9 @@ class Agent(ABC):
         self.hp = hyperparameters
         self.seed = seed
         self.rng = np.random.default_rng(seed)
+        #: The torch generator this agent's sampling draws from; None: torch's global one. A packed seed
+        #: (``agents/packed.py``) has its own, and its checkpoints hold that one's state.
+        self.torch_generator: Any = None
 
     @classmethod
     def unsupported_reason(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
@@ -172,7 +175,7 @@ class Agent(ABC):
         """
         from rltrain_service.agents.state import optimizer_state, rng_state
 
-        tensors, rng_meta = rng_state(self.rng)
+        tensors, rng_meta = rng_state(self.rng, self.torch_generator)
         meta: dict[str, Any] = {"rng": rng_meta}
         optimizer = getattr(self, "optimizer", None)
         if optimizer is not None:
@@ -184,7 +187,7 @@ class Agent(ABC):
         from rltrain_service.agents.state import load_optimizer_state, load_rng_state
 
         own = {k.removeprefix("state."): v for k, v in tensors.items() if k.startswith("state.")}
-        load_rng_state(self.rng, own, meta["rng"])
+        load_rng_state(self.rng, own, meta["rng"], self.torch_generator)
         if "optimizer" in meta:
             load_optimizer_state("optimizer", getattr(self, "optimizer"), own, meta["optimizer"])  # noqa: B009
 
@@ -216,6 +219,10 @@ class TrainingContext:
         self._sps_mark = (time.monotonic(), 0)
         self._evaluated_at = -1
         self.eval_seconds = 0.0  # wall time spent evaluating, so benchmarks can take it off the clock
+        #: Packed seeds: periodic evaluations wait in ``pending_evaluation`` (timestep, episode) until the
+        #: trainer runs them, all the seeds' together, before the next update.
+        self.defer_evaluations = False
+        self.pending_evaluation: tuple[int, int] | None = None
 
     def env_seed(self, seed: int) -> int:
         """The seed for an agent's first env reset: the job's seed, moved on when resuming."""
@@ -267,7 +274,13 @@ class TrainingContext:
         if eval_every and self.timesteps >= self._next_eval:
             while self._next_eval <= self.timesteps:
                 self._next_eval += eval_every
-            self.evaluate()
+            if self.defer_evaluations:
+                # The policy does not change until the next update: evaluating it later gives the same
+                # numbers, recorded at this timestep.
+                self._evaluated_at = self.timesteps
+                self.pending_evaluation = (self.timesteps, self.episodes)
+            else:
+                self.evaluate()
         now = time.monotonic()
         checkpoint_due = checkpoint.every_seconds is not None and now >= self._checkpoint_due_at
         if checkpoint.every_timesteps and self.timesteps >= self._next_checkpoint:
@@ -301,16 +314,23 @@ class TrainingContext:
         self.hooks.metric("train", self.timesteps, self.episodes, {k: float(v) for k, v in values.items()})
 
     def evaluate(self) -> None:
-        """Evaluate the greedy policy now; a new best is checkpointed as ``best``."""
+        """Evaluate the greedy policy now; a new best is checkpointed as ``best``. With
+        ``defer_evaluations`` (packed seeds), a periodic evaluation that falls due is left pending for the
+        trainer to run with the others' (``pending_evaluation``, ``record_evaluation``)."""
         if self._evaluated_at == self.timesteps:
             return
         self._evaluated_at = self.timesteps
         started = time.perf_counter()
         mean, std, length = self._evaluate()
-        duration = time.perf_counter() - started
+        self.record_evaluation(mean, std, length, time.perf_counter() - started, self.timesteps, self.episodes)
+
+    def record_evaluation(self, mean: float, std: float, length: float, duration: float, timestep: int,
+                          episode: int) -> None:
+        """The outcome of an evaluation of the policy as it was at ``timestep``: its metric, a ``best``
+        checkpoint when it is the best yet, and the stop when it reaches ``stop_on_eval_return``."""
         self.eval_seconds += duration
         self.last_eval_return = mean
-        self.hooks.metric("eval", self.timesteps, self.episodes,
+        self.hooks.metric("eval", timestep, episode,
                           {"eval_return_mean": mean, "eval_return_std": std, "eval_length_mean": length,
                            "eval_seconds": duration})
         if self.best_eval_return is None or mean > self.best_eval_return:

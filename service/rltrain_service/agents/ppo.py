@@ -127,64 +127,118 @@ class PPO(ActorCriticAgent):
                              clip: float, one_hot: torch.Tensor | None = None) -> MinibatchTerms:
         """Set the parameters' ``.grad`` to the gradient of the PPO loss on one minibatch.
 
-        The chain rule is written out (see ``backprop``); ``tests/test_backprop.py`` checks it against
-        autograd on the loss of this module's docstring. ``one_hot`` (discrete actions: the actions one-hot
-        encoded, which ``_update`` builds once per rollout) is computed here when not given. Returns the
-        per-sample terms the update's statistics are computed from (``update_stats``), once per update
-        rather than per minibatch.
+        The chain rule is written out (see ``backprop`` and ``loss_gradients``); ``tests/test_backprop.py``
+        checks it against autograd on the loss of this module's docstring. ``one_hot`` (discrete actions:
+        the actions one-hot encoded, which ``_update`` builds once per rollout) is computed here when not
+        given. Returns the per-sample terms the update's statistics are computed from (``update_stats``),
+        once per update rather than per minibatch.
         """
-        hp, model = self.hp, self.model
-        n = obs.shape[0]
+        model = self.model
         out, actor_inputs = backprop.forward(model.actor_layers, obs, model.activation)
         values, critic_inputs = backprop.forward(model.critic_layers, obs, model.activation)
-        values = values.squeeze(1)
-        if model.continuous:
-            std = model.log_std.exp()
-            z = (actions - out) / std  # the sampled noise, in units of std
-            new_log_prob = (-0.5 * z * z - model.log_std - 0.5 * math.log(2 * math.pi)).sum(1)
-            entropy: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
-            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + model.log_std).sum().expand(n)
-        else:
-            log_p = torch.log_softmax(out, dim=1)
-            p = log_p.exp()
-            new_log_prob = log_p.gather(1, actions.unsqueeze(1)).squeeze(1)
-            entropy = (p, log_p)  # the entropy itself is only needed for the statistics, unless ent_coef
-        log_ratio = new_log_prob - old_log_probs
-        ratio = log_ratio.exp()
-        if hp.normalize_advantage and n > 1:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        negative_advantages = -advantages
-        unclipped = negative_advantages * ratio
-        clipped = negative_advantages * torch.clamp(ratio, 1 - clip, 1 + clip)
-        # d(pg_loss)/d(log pi(a|s)): where the clipped term is the larger one it is flat in the ratio.
-        grad_log_prob = torch.where(unclipped >= clipped, unclipped, 0.0) / n
-        if hp.clip_range_vf is not None:
-            change = values - old_values
-            predicted = old_values + torch.clamp(change, -hp.clip_range_vf, hp.clip_range_vf)
-            value_flows = change.abs() < hp.clip_range_vf
-        else:
-            predicted, value_flows = values, None
-        value_error = predicted - returns
-        grad_values = (2.0 * hp.vf_coef / n) * value_error
-        if value_flows is not None:
-            grad_values = grad_values * value_flows
+        if not model.continuous and one_hot is None:
+            one_hot = torch.zeros_like(out).scatter_(1, actions.unsqueeze(1), 1.0)
+        grads = loss_gradients(self.hp, model.continuous, out, values.squeeze(1), actions, old_log_probs,
+                               advantages, returns, old_values, clip, model.log_std if model.continuous else None,
+                               one_hot)
+        if grads.log_std is not None:
+            model.log_std.grad = grads.log_std
+        backprop.backward(model.actor_layers, actor_inputs, grads.out, model.activation)
+        backprop.backward(model.critic_layers, critic_inputs, grads.values.unsqueeze(1), model.activation)
+        return grads.terms
 
-        # loss = pg_loss - ent_coef * entropy + vf_coef * v_loss, back through each head.
-        if model.continuous:
-            # d log pi / d mean = z / std; d log pi / d log_std = z^2 - 1; d entropy / d log_std = 1.
-            grad_out = grad_log_prob.unsqueeze(1) * z / std
-            model.log_std.grad = (grad_log_prob.unsqueeze(1) * (z * z - 1.0)).sum(0) - hp.ent_coef
+
+class LossGradients(NamedTuple):
+    """d(loss)/d(actor output), d(loss)/d(value), d(loss)/d(log std) (Gaussian policies), and the
+    per-sample terms of the update's statistics."""
+
+    out: torch.Tensor
+    values: torch.Tensor
+    log_std: torch.Tensor | None
+    terms: MinibatchTerms
+
+
+def loss_gradients(hp: PPOHyperparameters, continuous: bool, out: torch.Tensor, values: torch.Tensor,
+                   actions: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor,
+                   returns: torch.Tensor, old_values: torch.Tensor, clip: float | torch.Tensor,
+                   log_std: torch.Tensor | None, one_hot: torch.Tensor | None,
+                   mask: torch.Tensor | None = None) -> LossGradients:
+    """The gradient of the PPO loss (this module's docstring) with respect to the networks' outputs.
+
+    One seed: ``out`` is ``(n, actions)`` and the per-sample tensors ``(n,)``. Packed seeds
+    (``agents/packed.py``): a seed dimension first, ``out`` ``(S, n, actions)``, per-sample ``(S, n)``,
+    ``clip`` ``(S, 1)``, ``log_std`` ``(S, 1, actions)``, and ``mask`` ``(S, n)``: 1 for a sample of that
+    seed's minibatch, 0 for padding (seeds' minibatches differ in size, as their rollouts hold different
+    numbers of autoreset steps). Every mean is then per seed, over its own samples.
+    """
+    if mask is None:
+        n: int | torch.Tensor = out.shape[0]
+        per_row: int | torch.Tensor = n
+    else:
+        n = mask.sum(-1, keepdim=True).clamp(min=1)  # a seed with no sample here takes no step
+        per_row = n.unsqueeze(-1)
+    if continuous:
+        assert log_std is not None
+        std = log_std.exp()
+        z = (actions - out) / std  # the sampled noise, in units of std
+        new_log_prob = (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        entropy: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+        if mask is None:
+            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum().expand(out.shape[0])
         else:
-            # d log pi(a) / d logits = onehot(a) - p; d entropy / d logits = -p (log p + entropy).
-            if one_hot is None:
-                one_hot = torch.zeros_like(p).scatter_(1, actions.unsqueeze(1), 1.0)
-            grad_out = grad_log_prob.unsqueeze(1) * (one_hot - p)
-            if hp.ent_coef:
-                entropy_each = -(p * log_p).sum(1)
-                grad_out += (hp.ent_coef / n) * p * (log_p + entropy_each.unsqueeze(1))
-        backprop.backward(model.actor_layers, actor_inputs, grad_out, model.activation)
-        backprop.backward(model.critic_layers, critic_inputs, grad_values.unsqueeze(1), model.activation)
-        return MinibatchTerms(unclipped, clipped, value_error, ratio, log_ratio, entropy)
+            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1).expand(mask.shape)
+    else:
+        assert one_hot is not None
+        log_p = torch.log_softmax(out, dim=-1)
+        p = log_p.exp()
+        new_log_prob = log_p.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        entropy = (p, log_p)  # the entropy itself is only needed for the statistics, unless ent_coef
+    log_ratio = new_log_prob - old_log_probs
+    ratio = log_ratio.exp()
+    if hp.normalize_advantage:
+        if mask is None:
+            if out.shape[0] > 1:
+                advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        else:
+            assert isinstance(n, torch.Tensor)
+            centred = (advantages - (advantages * mask).sum(-1, keepdim=True) / n) * mask
+            std_a = (centred.square().sum(-1, keepdim=True) / (n - 1).clamp(min=1)).sqrt()
+            advantages = torch.where(n > 1, centred / (std_a + 1e-8), advantages)
+    negative_advantages = -advantages
+    unclipped = negative_advantages * ratio
+    clipped = negative_advantages * torch.clamp(ratio, 1 - clip, 1 + clip)  # type: ignore[arg-type]
+    # d(pg_loss)/d(log pi(a|s)): where the clipped term is the larger one it is flat in the ratio.
+    grad_log_prob = torch.where(unclipped >= clipped, unclipped, 0.0) / n
+    if hp.clip_range_vf is not None:
+        change = values - old_values
+        predicted = old_values + torch.clamp(change, -hp.clip_range_vf, hp.clip_range_vf)
+        value_flows = change.abs() < hp.clip_range_vf
+    else:
+        predicted, value_flows = values, None
+    value_error = predicted - returns
+    grad_values = (2.0 * hp.vf_coef / n) * value_error
+    if value_flows is not None:
+        grad_values = grad_values * value_flows
+    if mask is not None:
+        grad_log_prob = grad_log_prob * mask
+        grad_values = grad_values * mask
+
+    # loss = pg_loss - ent_coef * entropy + vf_coef * v_loss, back through each head.
+    grad_log_std = None
+    if continuous:
+        # d log pi / d mean = z / std; d log pi / d log_std = z^2 - 1; d entropy / d log_std = 1.
+        grad_out = grad_log_prob.unsqueeze(-1) * z / std
+        grad_log_std = (grad_log_prob.unsqueeze(-1) * (z * z - 1.0)).sum(-2) - hp.ent_coef
+    else:
+        # d log pi(a) / d logits = onehot(a) - p; d entropy / d logits = -p (log p + entropy).
+        assert one_hot is not None
+        grad_out = grad_log_prob.unsqueeze(-1) * (one_hot - p)
+        if hp.ent_coef:
+            entropy_each = -(p * log_p).sum(-1)
+            bonus = (hp.ent_coef / per_row) * p * (log_p + entropy_each.unsqueeze(-1))
+            grad_out += bonus if mask is None else bonus * mask.unsqueeze(-1)
+    return LossGradients(grad_out, grad_values, grad_log_std,
+                         MinibatchTerms(unclipped, clipped, value_error, ratio, log_ratio, entropy))
 
 
 UPDATE_STATS = ("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac")

@@ -42,11 +42,19 @@ def load_optimizer_state(prefix: str, optimizer: torch.optim.Optimizer, tensors:
     optimizer.load_state_dict({"state": state, "param_groups": groups})
 
 
-def rng_state(rng: np.random.Generator) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """The numpy generator (JSON) and torch's global generator (a byte tensor)."""
-    return {"rng.torch": torch.get_rng_state().numpy().copy()}, {"numpy": rng.bit_generator.state}
+def rng_state(rng: np.random.Generator, torch_generator: torch.Generator | None = None,
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The numpy generator (JSON) and the torch generator the agent draws from (a byte tensor): torch's
+    global one, or ``torch_generator`` where it has its own (a packed seed, ``agents/packed.py``)."""
+    state = torch_generator.get_state() if torch_generator is not None else torch.get_rng_state()
+    return {"rng.torch": state.numpy().copy()}, {"numpy": rng.bit_generator.state}
 
 
-def load_rng_state(rng: np.random.Generator, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+def load_rng_state(rng: np.random.Generator, tensors: dict[str, np.ndarray], meta: dict[str, Any],
+                   torch_generator: torch.Generator | None = None) -> None:
     rng.bit_generator.state = meta["numpy"]
-    torch.set_rng_state(torch.from_numpy(np.array(tensors["rng.torch"], dtype=np.uint8)))
+    state = torch.from_numpy(np.array(tensors["rng.torch"], dtype=np.uint8))
+    if torch_generator is not None:
+        torch_generator.set_state(state)
+    else:
+        torch.set_rng_state(state)

@@ -4,7 +4,8 @@ checkpoint. The worker calls ``run_training`` with its hooks; tests call it with
 from __future__ import annotations
 
 import platform
-from typing import Any
+from collections.abc import Callable
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -77,45 +78,91 @@ def checkpoint_metadata(config: JobSpec, policy_spec: dict[str, Any],
     }
 
 
-def run_training(config: JobSpec, hooks: TrainingHooks,
-                 resume: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None) -> TrainingResult:
-    """Train to the end of the budget, a solved evaluation, or a stop request; return the outcome.
+class TrainingRun:
+    """One job's training, set up: its agent (fresh from the seed, or restored from ``resume``), its
+    evaluation envs and its ``TrainingContext``. An agent's ``learn`` trains it; ``finish`` ends it.
 
     ``resume`` is a checkpoint's (tensors, metadata): the run continues from its weights, optimizer,
     buffers, random generators and counters. The episode that was in progress starts over.
     """
-    seed_everything(config.seed)
-    entry = get_env_entry(config.env)
-    agent = build_agent(config)
-    eval_envs = make_vec_env(config.env, config.env_kwargs, config.eval.episodes)
-    ctx: TrainingContext
 
-    def evaluate() -> tuple[float, float, float]:
-        return evaluate_policy(agent.predict, eval_envs, config.seed + EVAL_SEED_OFFSET)
+    def __init__(self, config: JobSpec, hooks: TrainingHooks,
+                 resume: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None):
+        seed_everything(config.seed)
+        self.config, self.hooks = config, hooks
+        entry = get_env_entry(config.env)
+        self.agent = agent = build_agent(config)
+        self.eval_envs = make_vec_env(config.env, config.env_kwargs, config.eval.episodes)
+        self.ctx = TrainingContext(config, hooks, lambda: entry.make(config.env_kwargs), self._evaluate, self._save)
+        if resume is not None:
+            tensors, metadata = resume
+            agent.load_policy_tensors(tensors)
+            agent.load_training_state(tensors, metadata["state"])
+            self.ctx.restore(metadata["context"])
 
-    def save(kind: str, eval_return: float | None) -> None:
+    def _evaluate(self) -> tuple[float, float, float]:
+        return evaluate_policy(self.agent.predict, self.eval_envs, self.config.seed + EVAL_SEED_OFFSET)
+
+    def _save(self, kind: str, eval_return: float | None) -> None:
+        agent, ctx = self.agent, self.ctx
         tensors, spec = agent.policy_tensors()
         state_tensors, state = agent.training_state()
         tensors.update(state_tensors)
-        metadata = checkpoint_metadata(config, spec, ctx.timesteps, ctx.episodes, kind, eval_return)
+        metadata = checkpoint_metadata(self.config, spec, ctx.timesteps, ctx.episodes, kind, eval_return)
         metadata.update(state=state, context=ctx.state())
-        hooks.checkpoint(kind, ctx.timesteps, ctx.episodes, eval_return, tensors, metadata)
+        self.hooks.checkpoint(kind, ctx.timesteps, ctx.episodes, eval_return, tensors, metadata)
 
-    ctx = TrainingContext(config, hooks, lambda: entry.make(config.env_kwargs), evaluate, save)
-    if resume is not None:
-        tensors, metadata = resume
-        agent.load_policy_tensors(tensors)
-        agent.load_training_state(tensors, metadata["state"])
-        ctx.restore(metadata["context"])
-    try:
-        agent.learn(ctx)
-        if ctx.stop_requested and hooks.checkpoint_before_stop():
-            save("periodic", None)
+    def finish(self) -> TrainingResult:
+        """After learning: a stopped run saves a resumable checkpoint when its hooks ask for one; a run
+        that was not stopped is evaluated once more and saves its ``final`` checkpoint."""
+        ctx = self.ctx
+        if ctx.stop_requested and self.hooks.checkpoint_before_stop():
+            self._save("periodic", None)
         if not ctx.stop_requested:
-            if config.eval.every_timesteps:
+            if self.config.eval.every_timesteps:
                 ctx.evaluate()
-            save("final", ctx.last_eval_return)
+            self._save("final", ctx.last_eval_return)
+        self.hooks.progress(ctx.timesteps, ctx.episodes)
+        return ctx.result()
+
+    def close(self) -> None:
+        self.eval_envs.close()
+
+
+def run_training(config: JobSpec, hooks: TrainingHooks,
+                 resume: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None) -> TrainingResult:
+    """Train to the end of the budget, a solved evaluation, or a stop request; return the outcome."""
+    run = TrainingRun(config, hooks, resume)
+    try:
+        run.agent.learn(run.ctx)
+        return run.finish()
     finally:
-        eval_envs.close()
-    hooks.progress(ctx.timesteps, ctx.episodes)
-    return ctx.result()
+        run.close()
+
+
+def run_packed_training(configs: list[JobSpec], hooks: list[TrainingHooks],
+                        resumes: list[tuple[dict[str, np.ndarray], dict[str, Any]] | None],
+                        on_finished: Callable[[int, TrainingResult], None]) -> None:
+    """Train several seeds of one PPO spec packed into one batched model (``agents/packed.py``), each
+    with its own hooks and resume point as ``run_training`` would; ``on_finished(i, result)`` is called
+    as each seed's run ends, while the others go on."""
+    from rltrain_service.agents.packed import Evaluation, learn_packed, take_global_generator
+    from rltrain_service.agents.ppo import PPO
+
+    runs: list[TrainingRun] = []
+    try:
+        for config, run_hooks, resume in zip(configs, hooks, resumes, strict=True):
+            run = TrainingRun(config, run_hooks, resume)
+            runs.append(run)
+            if not isinstance(run.agent, PPO):
+                raise ValueError(f"agent '{config.agent}' cannot be packed")
+            take_global_generator(run.agent)
+
+        def done(i: int) -> None:
+            on_finished(i, runs[i].finish())
+
+        learn_packed([cast(PPO, run.agent) for run in runs], [run.ctx for run in runs],
+                     [Evaluation(run.eval_envs, run.config.seed + EVAL_SEED_OFFSET) for run in runs], done)
+    finally:
+        for run in runs:
+            run.close()

@@ -135,6 +135,8 @@ class Group(Base):
     # The resolved JobSpec every seed shares, without its seed; and the seeds, in the order given.
     spec: Mapped[dict[str, Any]] = mapped_column(JSON)
     seeds: Mapped[list[int]] = mapped_column(JSON)
+    # How many of its queued jobs one worker claims together and trains packed (1: each alone).
+    pack: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
     idempotency_key: Mapped[str | None] = mapped_column(String(200))
     request_fingerprint: Mapped[str | None] = mapped_column(String(64))
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from collections import Counter
 
+from rltrain_service.agents.packed import PACKABLE_AGENTS
 from rltrain_service.errors import ValidationFailed
-from rltrain_service.jobs.resolve import resolve_job
+from rltrain_service.jobs.resolve import estimate_job, gib, resolve_job
 from rltrain_service.settings import Settings
 from rltrain_service.spec import GroupCreate, JobSpec
 
@@ -29,4 +30,13 @@ def resolve_group(request: GroupCreate, settings: Settings) -> list[JobSpec]:
         first = resolve_job(request.job.model_copy(update={"seed": seeds[0]}), settings)
     except ValidationFailed as exc:
         raise exc.under("job") from None
+    if request.pack > 1:
+        if first.agent not in PACKABLE_AGENTS:
+            raise ValidationFailed.at(["pack"], f"agent '{first.agent}' cannot be packed (packing takes "
+                                                f"{', '.join(PACKABLE_AGENTS)}); use pack 1")
+        packed = min(request.pack, len(seeds)) * estimate_job(first).memory_bytes
+        if packed > settings.max_job_memory_bytes:
+            raise ValidationFailed.at(["pack"], f"{request.pack} packed seeds would need about {gib(packed)} in "
+                                                f"one worker, more than {gib(settings.max_job_memory_bytes)} "
+                                                "(max_job_memory_bytes)")
     return [first.model_copy(update={"seed": seed}) for seed in seeds]

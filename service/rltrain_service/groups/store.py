@@ -39,7 +39,7 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
     shared = specs[0].model_dump(mode="json")
     shared.pop("seed")
     group = Group(id=job_store.new_id("grp"), owner=owner, name=request.job.name, created_at=utcnow(), spec=shared,
-                  seeds=[spec.seed for spec in specs], idempotency_key=idempotency_key,
+                  seeds=[spec.seed for spec in specs], pack=request.pack, idempotency_key=idempotency_key,
                   request_fingerprint=job_store.fingerprint(request) if idempotency_key else None)
     jobs = [job_store.new_job_row(spec, owner=owner) for spec in specs]
     try:

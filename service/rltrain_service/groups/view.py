@@ -42,6 +42,7 @@ def group_public(group: Group, jobs: list[Job]) -> dict[str, Any]:
         "status": status_counts(jobs),
         "state": state(jobs),
         "job": group.spec,
+        "pack": group.pack,
         "curves": None,
         "final": None,
     }

@@ -32,6 +32,8 @@ def job_manifest(spec: dict[str, Any], runtime: dict[str, Any] | None) -> dict[s
         "versions": versions,
         "device": (runtime or {}).get("device"),
         "service_version": (versions or {}).get("rltrain", __version__),
+        # The jobs of its packed group it trained with last (agents/packed.py); [] when it trained alone.
+        "packed_with": (runtime or {}).get("packed_with", []),
     }
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import secrets
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import timedelta
 from typing import Any
 
@@ -18,7 +18,7 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import CHECKPOINTS, EVENTS, JOBS, Checkpoint, Event, Job, utcnow
+from rltrain_service.db.models import CHECKPOINTS, EVENTS, JOBS, Checkpoint, Event, Group, Job, utcnow
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus, change_status
@@ -41,6 +41,8 @@ class Claim:
     job_id: str
     lease_token: str
     attempt: int
+    #: Jobs of the same packed group claimed with this one, to train together with it.
+    packed: tuple[Claim, ...] = ()
 
 
 def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
@@ -77,7 +79,11 @@ def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
 def claim_next_job(db: Database, worker_id: str, lease_seconds: float,
                    runtime: dict[str, Any] | None = None) -> Claim | None:
     """Take the highest-priority, oldest queued job, or return None when the queue is empty. ``runtime``
-    (what this worker trains with: library versions, device) is recorded on the job for its manifest."""
+    (what this worker trains with: library versions, device) is recorded on the job for its manifest.
+
+    A job of a packed group (``groups.pack`` > 1) comes with up to ``pack - 1`` more of its group's
+    queued jobs, each claimed as itself (its own lease, attempt and status), in ``Claim.packed``: the
+    worker trains them together (``agents/packed.py``)."""
     with db.write() as session:
         job = session.scalars(
             select(Job)
@@ -88,17 +94,40 @@ def claim_next_job(db: Database, worker_id: str, lease_seconds: float,
         ).first()
         if job is None:
             return None
-        now = utcnow()
-        job.attempts += 1
-        job.worker_id = worker_id
-        job.lease_token = secrets.token_hex(16)
-        job.lease_expires_at = now + timedelta(seconds=lease_seconds)
-        job.heartbeat_at = now
-        job.started_at = job.started_at or now
-        if runtime is not None:
-            job.runtime = runtime
-        change_status(session, job, JobStatus.RUNNING)
-        return Claim(job.id, job.lease_token, job.attempts)
+        claim = _claim(session, job, worker_id, lease_seconds, runtime)
+        pack = 1
+        if job.group_id is not None:
+            pack = session.scalar(select(Group.pack).where(Group.id == job.group_id)) or 1
+        if pack <= 1:
+            return claim
+        siblings = session.scalars(
+            select(Job)
+            .where(Job.group_id == job.group_id, Job.status == JobStatus.QUEUED)
+            .order_by(Job.pk)
+            .limit(pack - 1)
+            .with_for_update(skip_locked=True)
+        ).all()
+        packed = tuple(_claim(session, sibling, worker_id, lease_seconds, runtime) for sibling in siblings)
+        if runtime is not None and packed:  # each job's manifest says which others it trained with
+            together = [job, *siblings]
+            for member in together:
+                member.runtime = {**runtime, "packed_with": [other.id for other in together if other is not member]}
+        return replace(claim, packed=packed)
+
+
+def _claim(session: Session, job: Job, worker_id: str, lease_seconds: float,
+           runtime: dict[str, Any] | None) -> Claim:
+    now = utcnow()
+    job.attempts += 1
+    job.worker_id = worker_id
+    job.lease_token = secrets.token_hex(16)
+    job.lease_expires_at = now + timedelta(seconds=lease_seconds)
+    job.heartbeat_at = now
+    job.started_at = job.started_at or now
+    if runtime is not None:
+        job.runtime = runtime
+    change_status(session, job, JobStatus.RUNNING)
+    return Claim(job.id, job.lease_token, job.attempts)
 
 
 def _held_by(claim: Claim) -> tuple[Any, ...]:

@@ -54,7 +54,7 @@ MAX_CHECKPOINT_BYTES_PER_STEP = 64 * 2**10
 MAX_CHECKPOINT_BYTES_PER_SECOND = 16 * 2**20
 
 
-def _gib(n: float) -> str:
+def gib(n: float) -> str:
     return f"{n / 2**30:,.2f} GiB" if n >= 2**30 else f"{n / 2**20:,.0f} MiB"
 
 
@@ -68,14 +68,14 @@ def _check_resources(spec: JobCreate, estimate: ResourceEstimate, settings: Sett
                                   f"{settings.max_network_parameters:,}")
     if estimate.memory_bytes > settings.max_job_memory_bytes:
         raise ValidationFailed.at(["hyperparameters", estimate.memory_field],
-                                  f"{estimate.memory_what} would need about {_gib(estimate.memory_bytes)} in the "
-                                  f"worker (its {_gib(WORKER_BASELINE_BYTES)} baseline included); the limit is "
-                                  f"{_gib(settings.max_job_memory_bytes)} (max_job_memory_bytes)")
+                                  f"{estimate.memory_what} would need about {gib(estimate.memory_bytes)} in the "
+                                  f"worker (its {gib(WORKER_BASELINE_BYTES)} baseline included); the limit is "
+                                  f"{gib(settings.max_job_memory_bytes)} (max_job_memory_bytes)")
     checkpoint_limit = min(settings.max_checkpoint_bytes, max_blob_bytes(settings.resolved_database_url()))
     if estimate.checkpoint_bytes > checkpoint_limit:
         raise ValidationFailed.at(["hyperparameters", estimate.checkpoint_field],
-                                  f"a checkpoint would be about {_gib(estimate.checkpoint_bytes)}; the database takes "
-                                  f"at most {_gib(checkpoint_limit)} per checkpoint")
+                                  f"a checkpoint would be about {gib(estimate.checkpoint_bytes)}; the database takes "
+                                  f"at most {gib(checkpoint_limit)} per checkpoint")
     if spec.eval.every_timesteps is not None and max_episode_steps:
         worst = spec.eval.episodes * max_episode_steps
         if worst > MAX_EVAL_COST_RATIO * spec.eval.every_timesteps:
@@ -88,13 +88,13 @@ def _check_resources(spec: JobCreate, estimate: ResourceEstimate, settings: Sett
     if every_steps is not None and estimate.checkpoint_bytes > MAX_CHECKPOINT_BYTES_PER_STEP * every_steps:
         least = -(-estimate.checkpoint_bytes // MAX_CHECKPOINT_BYTES_PER_STEP)
         raise ValidationFailed.at(["checkpoint", "every_timesteps"],
-                                  f"a checkpoint of about {_gib(estimate.checkpoint_bytes)} every {every_steps:,} "
+                                  f"a checkpoint of about {gib(estimate.checkpoint_bytes)} every {every_steps:,} "
                                   f"steps writes more than {MAX_CHECKPOINT_BYTES_PER_STEP // 1024} KiB per step; "
                                   f"checkpoint every {least:,} steps or more")
     if every_seconds is not None and estimate.checkpoint_bytes > MAX_CHECKPOINT_BYTES_PER_SECOND * every_seconds:
         seconds = estimate.checkpoint_bytes / MAX_CHECKPOINT_BYTES_PER_SECOND
         raise ValidationFailed.at(["checkpoint", "every_seconds"],
-                                  f"a checkpoint of about {_gib(estimate.checkpoint_bytes)} every {every_seconds} s "
+                                  f"a checkpoint of about {gib(estimate.checkpoint_bytes)} every {every_seconds} s "
                                   f"writes more than {MAX_CHECKPOINT_BYTES_PER_SECOND // 2**20} MiB per second; "
                                   f"checkpoint every {seconds:.1f} s or more")
 

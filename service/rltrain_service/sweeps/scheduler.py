@@ -158,7 +158,7 @@ def start_trial(db: Database, settings: Settings, sweep: Sweep, request: SweepCr
     """The trial's group of seeds and the trial's row, in one transaction."""
     job = request.job.model_copy(update={"hyperparameters": {**request.job.hyperparameters, **params},
                                          "name": f"{(sweep.name or sweep.id)[:180]} trial {number}"})
-    group_request = GroupCreate(job=job, seeds=request.seeds, n_seeds=request.n_seeds)
+    group_request = GroupCreate(job=job, seeds=request.seeds, n_seeds=request.n_seeds, pack=request.pack)
     specs = resolve_group(group_request, settings)
     trial = SweepTrial(sweep_id=sweep.id, number=number, params=params, state="running", objective=None,
                        intermediate={}, created_at=utcnow())

@@ -15,12 +15,12 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from sqlalchemy.exc import SQLAlchemyError
 
-from rltrain_service.agents.base import WORKER_BASELINE_BYTES
-from rltrain_service.agents.trainer import run_training
+from rltrain_service.agents.base import WORKER_BASELINE_BYTES, TrainingResult
+from rltrain_service.agents.trainer import run_packed_training, run_training
 from rltrain_service.db.engine import Database
 from rltrain_service.db.faults import is_transient, public_reason, retry_transient
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
@@ -127,8 +127,15 @@ def run_attempt(db: Database, store: CheckpointStore, settings: Settings, claim:
     fault clears (or, when even that write cannot be made, when its lease expires). With ``limit_memory``
     (a worker process), training runs under the job's memory limit (worker/memory.py).
     """
+    return _guarded(db, store, settings, claim, shutdown,
+                    lambda: _attempt(db, store, settings, claim, shutdown, limit_memory))
+
+
+def _guarded(db: Database, store: CheckpointStore, settings: Settings, claim: Claim, shutdown: threading.Event,
+             work: Callable[[], Outcome]) -> Outcome:
+    """``work``'s outcome; a lost lease records nothing, and a transient fault hands the job back."""
     try:
-        return _attempt(db, store, settings, claim, shutdown, limit_memory)
+        return work()
     except LeaseLost:
         return Outcome(claim.job_id, None, StopReason.LEASE_LOST)
     except Exception as exc:
@@ -141,8 +148,23 @@ def _retrying(settings: Settings, what: str, operation: Callable[[], T], stop: t
     return retry_transient(operation, what=what, budget_seconds=settings.lease_seconds, stop=stop)
 
 
-def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
-             shutdown: threading.Event, limit_memory: bool) -> Outcome:
+@dataclass
+class _Started:
+    """A claimed job loaded, its resume point found, its heartbeat running: ready to train."""
+
+    claim: Claim
+    spec: JobSpec
+    hooks: JobHooks
+    resume: tuple[dict[str, Any], dict[str, Any]] | None
+    beat: Heartbeat
+
+    def stop_heartbeat(self) -> None:
+        self.beat.finished.set()
+        self.beat.join()
+
+
+def _start(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
+           shutdown: threading.Event) -> _Started:
     job = _retrying(settings, f"job {claim.job_id}: loading it", lambda: load_claimed_job(db, claim))
     spec = JobSpec.model_validate(job.spec)
     hooks = JobHooks(db, store, claim, settings.metrics_flush_interval, spec.checkpoint.keep_last, threading.Event(),
@@ -155,42 +177,113 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
     if claim.attempt > 1:
         _retrying(settings, f"job {claim.job_id}: recording its resume",
                   lambda: _record_resume(db, claim, job.last_seq, search))
-    extra = None
-    if limit_memory:
-        extra = max(estimate_job(spec).memory_bytes - WORKER_BASELINE_BYTES, 0) + settings.job_memory_headroom_bytes
     beat = Heartbeat(db, claim, settings, hooks, shutdown, job.running_seconds, spec.time_limit_seconds)
     beat.start()
+    return _Started(claim, spec, hooks, (resume.tensors, resume.metadata) if resume is not None else None, beat)
+
+
+def _memory_extra(settings: Settings, specs: list[JobSpec]) -> int:
+    """What a worker process may map beyond its baseline while it trains these jobs."""
+    need = sum(estimate_job(spec).memory_bytes - WORKER_BASELINE_BYTES for spec in specs)
+    return max(need, 0) + settings.job_memory_headroom_bytes
+
+
+def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
+             shutdown: threading.Event, limit_memory: bool) -> Outcome:
+    started = _start(db, store, settings, claim, shutdown)
     limit: int | None = None
     try:
-        with memory_limit(extra) as limit:
-            result = run_training(spec, hooks, (resume.tensors, resume.metadata) if resume is not None else None)
-        hooks.result.update(solved=result.solved, mean_return_last_100=result.mean_return_last_100)
-        hooks.timesteps, hooks.episodes = result.timesteps, result.episodes
+        with memory_limit(_memory_extra(settings, [started.spec]) if limit_memory else None) as limit:
+            result = run_training(started.spec, started.hooks, started.resume)
     except LeaseLost:
         raise
     except Exception as exc:
-        if hooks.stop_reason == StopReason.LEASE_LOST:
-            raise LeaseLost(claim.job_id) from exc
-        if is_transient(exc):
-            raise
-        # An error of the training itself, or a write the database refuses for good: the job fails,
-        # with a message that holds no SQL, parameters or paths of the service.
-        code = "storage_error" if isinstance(exc, SQLAlchemyError) else "training_error"
-        message = public_reason(exc)
-        if is_out_of_memory(exc):
-            code = "memory_limit"
-            within = f" of {limit / 2**30:.2f} GiB mapped" if limit is not None else ""
-            message = (f"the job ran out of memory: it went past its worker's memory limit{within} (its estimate "
-                       f"plus job_memory_headroom_bytes); use a smaller buffer, rollout or networks")
-        log.error("job %s failed (%s): %s\n%s", claim.job_id, code, message, traceback.format_exc())
-        progress = hooks.take_progress()
-        _retrying(settings, f"job {claim.job_id}: recording its failure", lambda: finish_job(
-            db, store, claim, JobStatus.FAILED, error_code=code, error_message=message, progress=progress,
-            write_id=progress.write_id))
-        return Outcome(job.id, JobStatus.FAILED, error_code=code)
+        return _failed(db, store, settings, started, exc, limit)
     finally:
-        beat.finished.set()
-        beat.join()
+        started.stop_heartbeat()
+    return _ended(db, store, settings, started, result)
+
+
+def run_packed_attempt(db: Database, store: CheckpointStore, settings: Settings, claims: list[Claim],
+                       shutdown: threading.Event, limit_memory: bool = False) -> list[Outcome]:
+    """``run_attempt`` for jobs of one packed group, trained together (``agents/packed.py``): each job is
+    started, resumed, heartbeated and recorded as itself, and each ends (its status written) as soon as
+    its own run does, while the others train on. An error of the training itself fails every job still
+    training; a transient fault hands each of them back."""
+    outcomes: dict[str, Outcome] = {}
+    started: list[_Started] = []
+    ended: set[int] = set()
+
+    def finished(i: int, result: TrainingResult) -> None:
+        run = started[i]
+        ended.add(i)
+        run.stop_heartbeat()
+        outcomes[run.claim.job_id] = _guarded(db, store, settings, run.claim, shutdown,
+                                              lambda: _ended(db, store, settings, run, result))
+
+    limit: int | None = None
+    try:
+        for claim in claims:
+            def start(claim: Claim = claim) -> Outcome:
+                started.append(_start(db, store, settings, claim, shutdown))
+                return Outcome(claim.job_id, JobStatus.RUNNING)
+            outcome = _guarded(db, store, settings, claim, shutdown, start)
+            if outcome.status != JobStatus.RUNNING:  # its lease was lost, or a fault handed it back
+                outcomes[claim.job_id] = outcome
+        if started:
+            extra = _memory_extra(settings, [run.spec for run in started]) if limit_memory else None
+            with memory_limit(extra) as limit:
+                run_packed_training([run.spec for run in started], [run.hooks for run in started],
+                                    [run.resume for run in started], finished)
+    except Exception as exc:
+        for i, run in enumerate(started):
+            if i not in ended:
+                def fail(run: _Started = run, error: Exception = exc) -> Outcome:
+                    if isinstance(error, LeaseLost):
+                        raise error
+                    return _failed(db, store, settings, run, error, limit)
+                outcomes[run.claim.job_id] = _guarded(db, store, settings, run.claim, shutdown, fail)
+        if len(outcomes) < len(claims):  # a job could not even be started: its lease will requeue it
+            raise
+    finally:
+        for run in started:
+            run.stop_heartbeat()
+    return [outcomes[claim.job_id] for claim in claims]
+
+
+def _failed(db: Database, store: CheckpointStore, settings: Settings, started: _Started, exc: Exception,
+            limit: int | None) -> Outcome:
+    """Record a training that raised: failed, with a public message; a lost lease or a transient fault
+    is raised for the caller to handle."""
+    claim, hooks = started.claim, started.hooks
+    if hooks.stop_reason == StopReason.LEASE_LOST:
+        raise LeaseLost(claim.job_id) from exc
+    if is_transient(exc):
+        raise exc
+    # An error of the training itself, or a write the database refuses for good: the job fails,
+    # with a message that holds no SQL, parameters or paths of the service.
+    code = "storage_error" if isinstance(exc, SQLAlchemyError) else "training_error"
+    message = public_reason(exc)
+    if is_out_of_memory(exc):
+        code = "memory_limit"
+        within = f" of {limit / 2**30:.2f} GiB mapped" if limit is not None else ""
+        message = (f"the job ran out of memory: it went past its worker's memory limit{within} (its estimate "
+                   f"plus job_memory_headroom_bytes); use a smaller buffer, rollout or networks")
+    log.error("job %s failed (%s): %s\n%s", claim.job_id, code, message,
+              "".join(traceback.format_exception(exc)))
+    progress = hooks.take_progress()
+    _retrying(settings, f"job {claim.job_id}: recording its failure", lambda: finish_job(
+        db, store, claim, JobStatus.FAILED, error_code=code, error_message=message, progress=progress,
+        write_id=progress.write_id))
+    return Outcome(claim.job_id, JobStatus.FAILED, error_code=code)
+
+
+def _ended(db: Database, store: CheckpointStore, settings: Settings, started: _Started,
+           result: TrainingResult) -> Outcome:
+    """Record a training that returned: succeeded, or how its stop request ended it."""
+    claim, hooks, spec = started.claim, started.hooks, started.spec
+    hooks.result.update(solved=result.solved, mean_return_last_100=result.mean_return_last_100)
+    hooks.timesteps, hooks.episodes = result.timesteps, result.episodes
     reason = hooks.stop_reason if result.stopped else None
     if reason == StopReason.LEASE_LOST:
         raise LeaseLost(claim.job_id)
@@ -206,7 +299,7 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
     _retrying(settings, f"job {claim.job_id}: recording its end", lambda: finish_job(
         db, store, claim, status, error_code=error_code, error_message=error_message, progress=progress,
         write_id=progress.write_id))
-    return Outcome(job.id, status, reason, error_code)
+    return Outcome(claim.job_id, status, reason, error_code)
 
 
 def _hand_back(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,

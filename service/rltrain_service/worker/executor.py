@@ -19,12 +19,13 @@ from rltrain_service.db.engine import Database
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.queue import Claim
 from rltrain_service.settings import Settings
-from rltrain_service.worker.attempt import Outcome, run_attempt
+from rltrain_service.worker.attempt import Outcome, run_attempt, run_packed_attempt
 
 
 class Executor(Protocol):
     def run(self, claim: Claim) -> Outcome:
-        """Run one attempt at the claimed job; return once its outcome is recorded (or its lease lost)."""
+        """Run one attempt at the claimed job (and at the jobs in ``claim.packed``, trained with it); return
+        once its outcome is recorded (or its lease lost)."""
         ...
 
     def close(self) -> None:
@@ -43,6 +44,10 @@ class LocalExecutor:
         self.limit_memory = limit_memory
 
     def run(self, claim: Claim) -> Outcome:
+        if claim.packed:  # jobs of a packed group, claimed together: they train as one batched model
+            outcomes = run_packed_attempt(self.db, self.store, self.settings, [claim, *claim.packed],
+                                          self.shutdown, self.limit_memory)
+            return outcomes[0]
         return run_attempt(self.db, self.store, self.settings, claim, self.shutdown, self.limit_memory)
 
     def close(self) -> None:

@@ -70,7 +70,8 @@ class Worker:
         claim = claim_next_job(self.db, self.worker_id, self.settings.lease_seconds, runtime())
         if claim is None:
             return False
-        log.info("worker %s runs job %s (attempt %d)", self.worker_id, claim.job_id, claim.attempt)
+        log.info("worker %s runs job %s (attempt %d)%s", self.worker_id, claim.job_id, claim.attempt,
+                 f", packed with {', '.join(c.job_id for c in claim.packed)}" if claim.packed else "")
         outcome = self.executor.run(claim)
         if outcome.status is None:
             log.warning("job %s: lease lost; another worker owns it now", claim.job_id)

@@ -1,0 +1,63 @@
+"""Packed seeds against separate jobs, through one running service, side by side.
+
+A group of 8 PPO seeds on CartPole-v1 (the bench's evaluation: 20 episodes every 2,500 env steps; each
+seed stops once an evaluation averages 475, or at 100k steps), submitted to ``rltrain serve`` with 2
+workers: once as 8 separate jobs (``pack`` 1), once packed (``pack`` 4: two packs of four, one per
+worker). The clock runs from the submit until every seed's job has ended; the runs alternate, so both
+sides see the same machine.
+
+    python -m bench.packed [--repeats 3] [--seeds 8] [--pack 4] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from bench.common import machine
+from bench.service import KEY, running_service
+
+EVAL_EVERY = 2500
+EVAL_EPISODES = 20
+
+
+def group_wall(client, seeds: int, pack: int) -> tuple[float, dict[str, int], list[float | None]]:
+    """Seconds from submit until every job of the group ended; the status counts; each seed's best eval."""
+    started = time.perf_counter()
+    group = client.submit_group(
+        agent="ppo", env="CartPole-v1", total_timesteps=100_000, stop_on_eval_return=475.0,
+        eval={"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, n_seeds=seeds, pack=pack)
+    done = client.wait_group(group.id, timeout=1800, poll_interval=0.1)
+    wall = time.perf_counter() - started
+    best = [seed.best_eval_return for seed in done.final.seeds] if done.final else []
+    return wall, done.status, best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=8)
+    parser.add_argument("--pack", type=int, default=4)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    from rltrain import Client
+
+    walls: dict[int, list[float]] = {1: [], args.pack: []}
+    with running_service(workers=args.workers) as service, Client(service.url, api_key=KEY) as client:
+        for repeat in range(args.repeats):
+            for pack in (1, args.pack) if repeat % 2 == 0 else (args.pack, 1):
+                wall, status, best = group_wall(client, args.seeds, pack)
+                walls[pack].append(wall)
+                solved = sum(1 for b in best if b is not None and b >= 475.0)
+                print(f"repeat {repeat}: pack {pack}: {wall:.2f} s, {status}, {solved}/{args.seeds} seeds solved")
+    separate, packed = statistics.median(walls[1]), statistics.median(walls[args.pack])
+    print(f"machine: {machine()}")
+    print(f"{args.seeds} PPO CartPole-v1 seeds through the service, {args.workers} workers, to every seed solved "
+          f"(or 100k steps): separate jobs median {separate:.2f} s {sorted(round(w, 2) for w in walls[1])}; "
+          f"pack {args.pack}: median {packed:.2f} s {sorted(round(w, 2) for w in walls[args.pack])}; "
+          f"ratio packed / separate {packed / separate:.2f} (target <= 0.5)")
+
+
+if __name__ == "__main__":
+    main()

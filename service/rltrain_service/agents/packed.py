@@ -1,0 +1,469 @@
+"""Packed seeds: several seeds of one PPO job spec trained in one process as one batched model.
+
+At CartPole's size one seed leaves most of a core idle in every torch call: the per-call overhead, not
+the arithmetic, sets the speed (see ``backprop``). Packed, S seeds share each call: every weight gets a
+seed dimension first, the forward and backward passes are batched matrix products
+(``backprop.forward_packed`` / ``backward_packed``), and one optimizer step updates every parameter of
+every seed in a handful of operations on one flat ``(S, parameters)`` buffer.
+
+Each seed keeps what makes it its own run, as if trained alone (``ppo.PPO.learn``, the readable
+reference this follows step for step):
+
+- its own environments, reset from its own seed, and its own ``TrainingContext`` (counters, evaluations,
+  checkpoints, metrics, stop requests), so each seed is its own job with its own results;
+- its own random streams: action sampling draws from a generator of its own, which starts where its
+  solo run's global generator would be after the same initialisation, and minibatch shuffling from its
+  own generator seeded as in the solo run;
+- its own optimizer state (Adam's moments and step count), its own learning-rate and clip-range
+  schedule (each seed's budget runs on its own step count) and its own gradient clipping;
+- its own end: a seed leaves the pack when its run is done (solved, budget spent, stopped), and the
+  others carry on without it.
+
+Each seed's ``PPO`` agent stays the one its checkpoints, evaluations and ``predict`` go through: its
+parameters and Adam moments are views of its row of the packed buffers, so a packed seed's checkpoint
+is an ordinary PPO checkpoint (it resumes packed or alone), and the evaluation sees the packed weights.
+
+Bit for bit: the network passes, the sampling, GAE and the minibatch order are the same numbers as the
+solo run's, so a seed's first rollout is its solo rollout (``tests/test_packed.py`` checks it bit for
+bit, on CartPole and on Pendulum). The update is not, for two reasons:
+
+1. A seed's rollout holds its own number of real transitions (autoreset steps are left out), so the
+   last minibatch of an epoch has a different size per seed. The packed update pads it to the longest
+   with masked samples, and sums over a padded minibatch round differently from sums over the
+   unpadded one.
+2. The optimizer is Adam written out over the packed buffer (torch's fused kernel takes one learning
+   rate per call, and each seed has its own), which rounds differently from the fused kernel.
+
+The difference after one update is at float32 rounding (the tests bound it). As in any RL run, such a
+difference grows over training until a seed's trajectory parts from its solo one; the packed seeds
+learn as well as solo ones (the tests train four to solved).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, cast
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from rltrain_service.agents import backprop
+from rltrain_service.agents.base import TrainingContext
+from rltrain_service.agents.common import encode_observations
+from rltrain_service.agents.onpolicy import VectorCollector, bootstrap_truncated, compute_gae
+from rltrain_service.agents.ppo import PPO, MinibatchTerms, approx_kl, loss_gradients, update_stats
+from rltrain_service.envs.catalog import make_vec_env
+
+#: The agents whose seeds can be packed.
+PACKABLE_AGENTS = ("ppo",)
+
+
+class PackedActorCritic:
+    """S ``ActorCritic`` models of one shape as one: every parameter (in ``model.parameters()`` order) is
+    a column range of the flat ``(S, P)`` buffer ``flat``, and each seed's own model parameters are views
+    of its row. Adam's moments (``exp_avg``, ``exp_avg_sq``) and step counts are packed the same way, as
+    views into each seed's own ``torch.optim.Adam`` state."""
+
+    def __init__(self, agents: list[PPO]):
+        first = agents[0].model
+        self.continuous, self.activation = first.continuous, first.activation
+        self.observation_space = first.observation_space
+        self.n_actions = 0 if first.continuous else int(cast(spaces.Discrete, first.action_space).n)
+        self.shapes = [p.shape for p in first.parameters()]
+        sizes = [p.numel() for p in first.parameters()]
+        self.bounds = list(zip(np.cumsum([0, *sizes[:-1]]).tolist(), np.cumsum(sizes).tolist(), strict=True))
+        index = {id(p): i for i, p in enumerate(first.parameters())}
+        self.actor_index = [(index[id(w)], index[id(b)]) for w, b in first.actor_layers]
+        self.critic_index = [(index[id(w)], index[id(b)]) for w, b in first.critic_layers]
+        self.log_std_index = index[id(first.log_std)] if first.continuous else None
+        #: Where each gradient ``_minibatch_gradients`` computes (actor layers, critic layers, log std)
+        #: goes in the parameters' order.
+        self.gradient_order = [i for pair in self.actor_index + self.critic_index for i in pair]
+        if self.log_std_index is not None:
+            self.gradient_order.append(self.log_std_index)
+        assert sorted(self.gradient_order) == list(range(len(sizes)))
+        self.agents = agents
+        self.flat = torch.stack([torch.cat([p.detach().reshape(-1) for p in a.model.parameters()]) for a in agents])
+        self.exp_avg = torch.zeros_like(self.flat)
+        self.exp_avg_sq = torch.zeros_like(self.flat)
+        self.steps = torch.zeros(len(agents))
+        for s, agent in enumerate(agents):  # a resumed seed brings its Adam state
+            states = [agent.optimizer.state.get(p) for p in agent.model.parameters()]
+            if all(states):
+                self.exp_avg[s] = torch.cat([st["exp_avg"].reshape(-1) for st in states])  # type: ignore[index]
+                self.exp_avg_sq[s] = torch.cat([st["exp_avg_sq"].reshape(-1) for st in states])  # type: ignore[index]
+                self.steps[s] = float(states[0]["step"])  # type: ignore[index]
+        self._bind()
+
+    def __len__(self) -> int:
+        return len(self.agents)
+
+    def _views(self, buffer: torch.Tensor) -> list[torch.Tensor]:
+        n = buffer.shape[0]
+        return [buffer[:, a:b].view(n, *shape) for (a, b), shape in zip(self.bounds, self.shapes, strict=True)]
+
+    def _bind(self) -> None:
+        """Point every seed's model parameters and Adam state at its row of the packed buffers."""
+        self.params = self._views(self.flat)
+        self.actor_layers = [(self.params[w], self.params[b]) for w, b in self.actor_index]
+        self.critic_layers = [(self.params[w], self.params[b]) for w, b in self.critic_index]
+        self.log_std = self.params[self.log_std_index] if self.log_std_index is not None else None
+        exp_avg, exp_avg_sq = self._views(self.exp_avg), self._views(self.exp_avg_sq)
+        for s, agent in enumerate(self.agents):
+            for j, param in enumerate(agent.model.parameters()):
+                param.data = self.params[j][s]
+                agent.optimizer.state[param] = {"step": self.steps[s], "exp_avg": exp_avg[j][s],
+                                                "exp_avg_sq": exp_avg_sq[j][s]}
+
+    def keep(self, seeds: list[int]) -> None:
+        """Drop every seed but ``seeds`` (positions in the pack). The dropped seeds' models keep their
+        last values (views of the old buffers)."""
+        rows = torch.tensor(seeds, dtype=torch.int64)
+        self.agents = [self.agents[s] for s in seeds]
+        self.flat, self.exp_avg, self.exp_avg_sq = (t.index_select(0, rows) for t in
+                                                    (self.flat, self.exp_avg, self.exp_avg_sq))
+        self.steps = self.steps.index_select(0, rows)
+        self._bind()
+
+    @torch.no_grad()
+    def sample(self, obs: torch.Tensor, generators: list[torch.Generator],
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``ActorCritic.sample`` for every seed: obs ``(S, n, d)``; seed s draws from ``generators[s]``."""
+        out, _ = backprop.forward_packed(self.actor_layers, obs, self.activation)
+        if self.continuous:
+            assert self.log_std is not None
+            noise = torch.stack([torch.randn(out.shape[1:], generator=g) for g in generators])
+            log_std = self.log_std.unsqueeze(1)
+            actions = out + log_std.exp() * noise
+            log_probs = (-0.5 * noise**2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+        else:
+            log_all = torch.log_softmax(out, dim=-1)
+            cdf = log_all.exp().cumsum(-1)
+            below = torch.stack([torch.rand(out.shape[1], 1, generator=g) for g in generators]) > cdf
+            actions = below.sum(-1).clamp_(max=out.shape[-1] - 1)
+            log_probs = log_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        return actions, log_probs, self.value(obs)
+
+    @torch.no_grad()
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return backprop.forward_packed(self.critic_layers, obs, self.activation)[0].squeeze(-1)
+
+    @torch.no_grad()
+    def adam_step(self, grads: torch.Tensor, lr: torch.Tensor, active: torch.Tensor, max_grad_norm: float,
+                  betas: tuple[float, float], eps: float) -> None:
+        """Clip each seed's gradient to its global norm, then Adam (torch's update rule) for the seeds in
+        ``active``; the others' parameters and moments are left as they were."""
+        beta1, beta2 = betas
+        norm = torch.linalg.vector_norm(grads, dim=1, keepdim=True)
+        grads = grads * torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0)
+        steps = self.steps + active
+        exp_avg = torch.lerp(self.exp_avg, grads, 1 - beta1)
+        exp_avg_sq = self.exp_avg_sq * beta2 + (1 - beta2) * grads * grads
+        bias1 = (1 - beta1 ** steps).unsqueeze(1)
+        bias2 = (1 - beta2 ** steps).unsqueeze(1)
+        denom = exp_avg_sq.sqrt() / bias2.sqrt() + eps
+        updated = self.flat - (lr.unsqueeze(1) / bias1) * exp_avg / denom
+        keep = active.unsqueeze(1)
+        if bool(active.all()):
+            self.flat.copy_(updated)
+            self.exp_avg.copy_(exp_avg)
+            self.exp_avg_sq.copy_(exp_avg_sq)
+        else:
+            self.flat.copy_(torch.where(keep, updated, self.flat))
+            self.exp_avg.copy_(torch.where(keep, exp_avg, self.exp_avg))
+            self.exp_avg_sq.copy_(torch.where(keep, exp_avg_sq, self.exp_avg_sq))
+        self.steps.copy_(steps)
+
+
+class PackedRollout:
+    """Every seed's rollout stacked: ``(S, steps * envs, ...)``, each seed's rows in its solo order."""
+
+    def __init__(self, observations, actions, log_probs, advantages, returns, values, valid):
+        self.observations, self.actions, self.log_probs = observations, actions, log_probs
+        self.advantages, self.returns, self.values, self.valid = advantages, returns, values, valid
+
+
+def collect_packed(model: PackedActorCritic, lanes: list[VectorCollector], generators: list[torch.Generator],
+                   n_steps: int, gamma: float, gae_lambda: float) -> PackedRollout:
+    """``VectorCollector.collect`` for every seed at once: one packed forward pass per step, then each
+    seed's own environments step with its actions."""
+    S, n = len(lanes), lanes[0].n
+    obs_dim = lanes[0].obs.shape[1]
+    observations = np.zeros((n_steps, S, n, obs_dim), dtype=np.float32)
+    action_shape = (n_steps, S, n, *(cast(spaces.Box, lanes[0].model.action_space).shape if model.continuous else ()))
+    actions = torch.zeros(action_shape, dtype=torch.float32 if model.continuous else torch.int64)
+    log_probs = torch.zeros((n_steps, S, n))
+    values = np.zeros((n_steps, S, n), dtype=np.float32)
+    rewards = np.zeros((n_steps, S, n), dtype=np.float32)
+    ends = np.zeros((n_steps, S, n), dtype=bool)
+    valid = np.zeros((n_steps, S, n), dtype=np.float32)
+    for t in range(n_steps):
+        for s, lane in enumerate(lanes):
+            observations[t, s] = lane.obs
+        action, log_probs[t], value = model.sample(torch.from_numpy(observations[t]), generators)
+        values[t] = value.numpy()
+        actions[t] = action
+        steps = [lane._step(action[s]) for s, lane in enumerate(lanes)]
+        if any(truncated.any() for _, _, truncated, _ in steps):
+            final = np.stack([lane.final_obs for lane in lanes])
+            final_values = model.value(torch.from_numpy(final)).numpy()
+        for s, (r, terminated, truncated, ok) in enumerate(steps):
+            if truncated.any():
+                r = bootstrap_truncated(r, truncated, terminated, final_values[s], gamma)
+            rewards[t, s], ends[t, s], valid[t, s] = r, terminated | truncated, ok
+    last_values = model.value(torch.from_numpy(np.stack([lane.obs for lane in lanes]))).numpy()
+    # GAE runs down each column on its own: every seed's envs side by side are its solo arithmetic.
+    columns = (n_steps, S * n)
+    advantages, returns = compute_gae(rewards.reshape(columns), values.reshape(columns),
+                                      (ends | (valid == 0)).reshape(columns), last_values.reshape(S * n),
+                                      gamma, gae_lambda)
+
+    def per_seed(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """(steps, S, envs, ...) -> (S, steps * envs, ...), each seed's rows in its solo (step, env) order."""
+        tensor = torch.from_numpy(x) if isinstance(x, np.ndarray) else x
+        tensor = tensor.reshape(n_steps, S, n, *tensor.shape[3:]) if tensor.dim() == 2 else tensor
+        return tensor.transpose(0, 1).reshape(S, n_steps * n, *tensor.shape[3:])
+
+    return PackedRollout(per_seed(observations), per_seed(actions), per_seed(log_probs),
+                         per_seed(advantages), per_seed(returns), per_seed(values), per_seed(valid))
+
+
+def update_packed(model: PackedActorCritic, hp: Any, rollout: PackedRollout, clip: torch.Tensor, lr: torch.Tensor,
+                  updating: torch.Tensor, shuffles: list[torch.Generator]) -> list[dict[str, float] | None]:
+    """``PPO._update`` for every seed in ``updating`` (a bool per seed): the same epochs, minibatches and
+    early stop, per seed; returns each updated seed's statistics (None for the others)."""
+    S, B = len(model), hp.batch_size
+    seeds = torch.arange(S).unsqueeze(1)
+    indexes = [torch.nonzero(rollout.valid[s]).squeeze(1) for s in range(S)]
+    per_sample = torch.stack([rollout.log_probs, rollout.advantages, rollout.returns, rollout.values])
+    one_hot = None
+    if not model.continuous:
+        one_hot = torch.zeros(*rollout.actions.shape, model.n_actions)
+        one_hot.scatter_(-1, rollout.actions.unsqueeze(-1), 1.0)
+    running = updating.clone()  # seeds whose epochs go on (target_kl stops each on its own)
+    kept: list[tuple[MinibatchTerms, torch.Tensor]] = []  # each minibatch's terms, and whose they are
+    for _ in range(hp.n_epochs):
+        if not bool(running.any()):
+            break
+        orders = [index[torch.randperm(index.numel(), generator=g)] for index, g in zip(indexes, shuffles, strict=True)]
+        batches = max(-(-order.numel() // B) for order in orders)
+        width = batches * B
+        # Padding repeats a seed's first sample (masked out): real numbers, so 0 * padding stays 0.
+        padded = torch.stack([torch.cat([o, o[:1].expand(width - o.numel())]) if o.numel() else
+                              o.new_zeros(width) for o in orders])
+        present = torch.stack([torch.arange(width) < o.numel() for o in orders]).float()
+        epoch: list[tuple[MinibatchTerms, torch.Tensor]] = []
+        for k in range(batches):
+            mb, mask = padded[:, k * B:(k + 1) * B], present[:, k * B:(k + 1) * B] * running.unsqueeze(1)
+            active = mask.any(1)
+            if not bool(active.any()):
+                continue
+            old_log_probs, advantages, returns, old_values = per_sample[:, seeds, mb].unbind(0)
+            obs = rollout.observations[seeds, mb]
+            actions = rollout.actions[seeds, mb]
+            terms, grads = _minibatch_gradients(model, hp, obs, actions, old_log_probs, advantages, returns,
+                                                old_values, clip, None if one_hot is None else one_hot[seeds, mb],
+                                                mask)
+            model.adam_step(grads, lr, active, hp.max_grad_norm, (0.9, 0.999), 1e-5)
+            epoch.append((terms, mask.bool()))
+        kept += epoch
+        if hp.target_kl is not None and epoch:
+            joined, whose = _joined(epoch)
+            for s in torch.nonzero(running).squeeze(1).tolist():
+                if bool(whose[s].any()) and float(approx_kl([_select(joined, whose[s], s)])) > hp.target_kl:
+                    running[s] = False
+    stats: list[dict[str, float] | None] = [None] * S
+    if kept:
+        joined, whose = _joined(kept)
+        for s in torch.nonzero(updating).squeeze(1).tolist():
+            stats[s] = update_stats([_select(joined, whose[s], s)] if bool(whose[s].any()) else [], float(clip[s]))
+    return stats
+
+
+def _joined(minibatches: list[tuple[MinibatchTerms, torch.Tensor]]) -> tuple[MinibatchTerms, torch.Tensor]:
+    """Packed minibatches' terms side by side along the sample dimension, and whose samples they are."""
+    terms = [t for t, _ in minibatches]
+    entropy: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+    if isinstance(terms[0].entropy, tuple):
+        parts = [cast(tuple[torch.Tensor, torch.Tensor], t.entropy) for t in terms]
+        entropy = (torch.cat([p for p, _ in parts], dim=1), torch.cat([q for _, q in parts], dim=1))
+    else:
+        entropy = torch.cat([cast(torch.Tensor, t.entropy) for t in terms], dim=1)
+    def cat(name: str) -> torch.Tensor:
+        return torch.cat([getattr(t, name) for t in terms], dim=1)
+
+    joined = MinibatchTerms(cat("unclipped"), cat("clipped"), cat("value_error"), cat("ratio"), cat("log_ratio"),
+                            entropy)
+    return joined, torch.cat([mask for _, mask in minibatches], dim=1)
+
+
+def _select(terms: MinibatchTerms, mask: torch.Tensor, s: int) -> MinibatchTerms:
+    """Seed ``s``'s own samples of packed terms."""
+    entropy = terms.entropy
+    if isinstance(entropy, tuple):
+        entropy = (entropy[0][s][mask], entropy[1][s][mask])
+    else:
+        entropy = entropy[s][mask]
+    return MinibatchTerms(terms.unclipped[s][mask], terms.clipped[s][mask], terms.value_error[s][mask],
+                          terms.ratio[s][mask], terms.log_ratio[s][mask], entropy)
+
+
+@torch.no_grad()
+def _minibatch_gradients(model: PackedActorCritic, hp: Any, obs, actions, old_log_probs, advantages, returns,
+                         old_values, clip: torch.Tensor, one_hot: torch.Tensor | None,
+                         mask: torch.Tensor) -> tuple[MinibatchTerms, torch.Tensor]:
+    """``PPO._minibatch_gradients`` for every seed: the terms, and the gradient as one ``(S, P)`` tensor
+    in the parameters' order."""
+    out, actor_inputs = backprop.forward_packed(model.actor_layers, obs, model.activation)
+    values, critic_inputs = backprop.forward_packed(model.critic_layers, obs, model.activation)
+    log_std = model.log_std.unsqueeze(1) if model.log_std is not None else None
+    grads = loss_gradients(hp, model.continuous, out, values.squeeze(-1), actions, old_log_probs, advantages,
+                           returns, old_values, clip, log_std, one_hot, mask)
+    parts = backprop.backward_packed(model.actor_layers, actor_inputs, grads.out, model.activation)
+    parts += backprop.backward_packed(model.critic_layers, critic_inputs, grads.values.unsqueeze(-1), model.activation)
+    if grads.log_std is not None:
+        parts.append(grads.log_std)
+    S = len(model)
+    ordered: list[torch.Tensor] = [parts[0]] * len(parts)
+    for position, part in zip(model.gradient_order, parts, strict=True):
+        ordered[position] = part.reshape(S, -1)
+    return grads.terms, torch.cat(ordered, dim=1)
+
+
+def take_global_generator(agent: PPO) -> None:
+    """Give a packed seed's agent a generator of its own that starts where torch's global one is now:
+    called right after its run is set up (seeded, or restored from a checkpoint), so its sampling draws
+    the numbers its solo run would, and its checkpoints record that generator."""
+    generator = torch.Generator()
+    generator.set_state(torch.get_rng_state())
+    agent.torch_generator = generator
+
+
+@dataclass
+class _Lane:
+    """One seed in the pack: its position among the seeds, its environments and its random streams."""
+
+    position: int
+    collector: VectorCollector
+    sampling: torch.Generator
+    shuffling: torch.Generator
+    evaluation: Evaluation
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Where a seed's evaluations run: its evaluation envs, reset from ``seed`` each time."""
+
+    envs: gym.vector.VectorEnv
+    seed: int
+
+
+@torch.no_grad()
+def evaluate_packed(model: PackedActorCritic, rows: list[int], evaluations: list[Evaluation],
+                    ) -> list[tuple[float, float, float]]:
+    """``common.evaluate_policy`` of the greedy policy of each seed in ``rows`` (positions in the pack),
+    all at once: one packed forward pass per step, each seed's own envs stepped with its actions (and
+    no longer once its episodes have all ended). The same numbers as evaluating each alone."""
+    index = torch.tensor(rows, dtype=torch.int64)
+    layers = [(w.index_select(0, index), b.index_select(0, index)) for w, b in model.actor_layers]
+    space = model.observation_space
+    obs = [e.envs.reset(seed=e.seed)[0] for e in evaluations]
+    n = evaluations[0].envs.num_envs
+    returns = np.zeros((len(rows), n))
+    lengths = np.zeros((len(rows), n), dtype=np.int64)
+    running = np.ones((len(rows), n), dtype=bool)
+    while running.any():
+        x = torch.from_numpy(np.stack([encode_observations(space, o) for o in obs]))
+        out, _ = backprop.forward_packed(layers, x, model.activation)
+        for k, evaluation in enumerate(evaluations):
+            if not running[k].any():
+                continue
+            agent_model = model.agents[rows[k]].model
+            actions = (torch.clamp(out[k], agent_model.low, agent_model.high) if model.continuous
+                       else out[k].argmax(dim=1)).numpy()
+            obs[k], rewards, terminated, truncated, _ = evaluation.envs.step(actions)
+            returns[k] += np.asarray(rewards, dtype=np.float64) * running[k]
+            lengths[k] += running[k]
+            running[k] &= ~(np.asarray(terminated) | np.asarray(truncated))
+    return [(float(r.mean()), float(r.std()), float(length.mean())) for r, length in zip(returns, lengths,
+                                                                                        strict=True)]
+
+
+def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations: list[Evaluation],
+                 on_done: Callable[[int], None]) -> None:
+    """Train every seed until its context is done, as ``PPO.learn`` would alone; call ``on_done(i)`` (i:
+    the seed's position in ``agents``) as each one finishes, while the others go on.
+
+    Periodic evaluations that fall due during a rollout run after it, every such seed's together
+    (``evaluate_packed``), before the update: the policy has not changed meanwhile, so each gives the
+    numbers it would have given at its timestep, where its metric is recorded. (Its ``best``
+    checkpoint holds the counters of the end of that rollout, with the same weights.)"""
+    hp = agents[0].hp
+    for agent in agents[1:]:
+        if agent.hp != hp:
+            raise ValueError("packed seeds must share their hyperparameters")
+    lanes: list[_Lane] = []
+    for i, (agent, ctx) in enumerate(zip(agents, contexts, strict=True)):
+        if ctx.done:
+            on_done(i)
+            continue
+        if agent.torch_generator is None:
+            raise ValueError("a packed seed needs its own torch generator (take_global_generator)")
+        ctx.defer_evaluations = True
+        envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, hp.n_envs)
+        lanes.append(_Lane(i, VectorCollector(envs, agent.model, ctx, ctx.env_seed(agent.seed)),
+                           agent.torch_generator, torch.Generator().manual_seed(agent.seed), evaluations[i]))
+    if not lanes:
+        return
+    model = PackedActorCritic([agents[lane.position] for lane in lanes])
+    try:
+        while lanes:
+            ctxs = [contexts[lane.position] for lane in lanes]
+            remaining = [1.0 - ctx.budget_used for ctx in ctxs]
+            lr = [hp.learning_rate * (r if hp.anneal_lr else 1.0) for r in remaining]
+            clip = [hp.clip_range * (r if hp.anneal_clip_range else 1.0) for r in remaining]
+            for lane, rate in zip(lanes, lr, strict=True):
+                agents[lane.position].set_learning_rate(rate)  # what the seed's checkpoints record
+            rollout = collect_packed(model, [lane.collector for lane in lanes], [lane.sampling for lane in lanes],
+                                     hp.n_steps, hp.gamma, hp.gae_lambda)
+            _run_pending_evaluations(model, lanes, ctxs)
+            updating = torch.tensor([not ctx.stop_requested for ctx in ctxs])
+            if bool(updating.any()):
+                stats = update_packed(model, hp, rollout, torch.tensor(clip).unsqueeze(1), torch.tensor(lr),
+                                      updating, [lane.shuffling for lane in lanes])
+                for ctx, rate, clip_s, values in zip(ctxs, lr, clip, stats, strict=True):
+                    if values is not None:
+                        ctx.log_train(learning_rate=rate, clip_range=clip_s, **values)
+            stay = [k for k, ctx in enumerate(ctxs) if not ctx.done]
+            if len(stay) == len(lanes):
+                continue
+            for k, lane in enumerate(lanes):
+                if k not in stay:
+                    lane.collector.envs.close()
+                    ctxs[k].defer_evaluations = False  # its final evaluation runs at once
+                    on_done(lane.position)
+            lanes = [lanes[k] for k in stay]
+            if stay:
+                model.keep(stay)
+    finally:
+        for lane in lanes:
+            lane.collector.envs.close()
+
+
+def _run_pending_evaluations(model: PackedActorCritic, lanes: list[_Lane], ctxs: list[TrainingContext]) -> None:
+    due = [k for k, ctx in enumerate(ctxs) if ctx.pending_evaluation is not None]
+    if not due:
+        return
+    started = time.perf_counter()
+    outcomes = evaluate_packed(model, due, [lanes[k].evaluation for k in due])
+    duration = (time.perf_counter() - started) / len(due)  # each seed's share of the time
+    for k, (mean, std, length) in zip(due, outcomes, strict=True):
+        ctx = ctxs[k]
+        assert ctx.pending_evaluation is not None
+        timestep, episode = ctx.pending_evaluation
+        ctx.pending_evaluation = None
+        ctx.record_evaluation(mean, std, length, duration, timestep, episode)

@@ -1,0 +1,331 @@
+"""Packed seeds (agents/packed.py) against the same seeds trained alone, and through the service."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from rltrain import Client, ValidationFailed
+from rltrain_service.agents import backprop
+from rltrain_service.agents.base import NullHooks
+from rltrain_service.agents.common import clipped_adam_step
+from rltrain_service.agents.networks import mlp
+from rltrain_service.agents.onpolicy import VectorCollector
+from rltrain_service.agents.packed import (
+    Evaluation,
+    PackedActorCritic,
+    collect_packed,
+    evaluate_packed,
+    take_global_generator,
+    update_packed,
+)
+from rltrain_service.agents.registry import AGENTS
+from rltrain_service.agents.trainer import EVAL_SEED_OFFSET, TrainingRun, run_packed_training, run_training
+from rltrain_service.envs.catalog import env_spaces, make_vec_env
+from rltrain_service.jobs.resolve import resolve_hyperparameters
+from rltrain_service.spec import CheckpointConfig, EvalConfig, JobSpec
+from tests.serving import OPERATOR_KEY, start_server
+
+
+def spec(seed: int, env: str = "CartPole-v1", **fields) -> JobSpec:
+    hp = resolve_hyperparameters(AGENTS["ppo"], env, fields.pop("hyperparameters", {}), env_spaces(env)[0])
+    base = {"total_timesteps": 5000, "eval": EvalConfig(every_timesteps=None, episodes=2),
+            "checkpoint": CheckpointConfig(every_seconds=None)}
+    return JobSpec(agent="ppo", env=env, hyperparameters=hp.model_dump(mode="json"), seed=seed, **{**base, **fields})
+
+
+class Recorder(NullHooks):
+    def __init__(self):
+        self.metrics: list[tuple[str, int, dict]] = []
+        self.checkpoints: list[tuple[str, dict, dict]] = []
+
+    def metric(self, kind, timestep, episode, values):
+        self.metrics.append((kind, timestep, values))
+
+    def checkpoint(self, kind, timestep, episode, eval_return, tensors, metadata):
+        self.checkpoints.append((kind, {k: np.array(v, copy=True) for k, v in tensors.items()}, metadata))
+
+    def returns(self) -> list[float]:
+        return [v["return"] for kind, _, v in self.metrics if kind == "episode"]
+
+
+def solo_runs(specs: list[JobSpec]) -> list[TrainingRun]:
+    """Each seed set up as its solo run would be, its sampling on a generator of its own (as packed)."""
+    runs = []
+    for s in specs:
+        run = TrainingRun(s, NullHooks())
+        take_global_generator(run.agent)
+        runs.append(run)
+    return runs
+
+
+def test_packed_network_passes_equal_solo_bit_for_bit():
+    torch.manual_seed(0)
+    nets = [mlp(4, [16, 16], 3, "tanh", out_gain=0.01) for _ in range(3)]
+    solo = [backprop.linear_layers(net) for net in nets]
+    packed = [(torch.stack([layers[k][0] for layers in solo]), torch.stack([layers[k][1] for layers in solo]))
+              for k in range(3)]
+    x, upstream = torch.randn(3, 40, 4), torch.randn(3, 40, 3)
+    with torch.no_grad():
+        out, inputs = backprop.forward_packed(packed, x, "tanh")
+        grads = backprop.backward_packed(packed, inputs, upstream, "tanh")
+        for s, layers in enumerate(solo):
+            alone, alone_inputs = backprop.forward(layers, x[s], "tanh")
+            backprop.backward(layers, alone_inputs, upstream[s], "tanh")
+            assert torch.equal(alone, out[s])
+            for param, grad in zip((p for pair in layers for p in pair), grads, strict=True):
+                assert torch.equal(param.grad, grad[s])
+
+
+@pytest.mark.parametrize("env", ["CartPole-v1", "Pendulum-v1"])
+def test_first_rollout_is_the_solo_rollout_bit_for_bit(env):
+    specs = [spec(seed, env) for seed in (0, 1, 2)]
+    hp = AGENTS["ppo"].Hyperparameters.model_validate(specs[0].hyperparameters)
+    solo, packed_runs = solo_runs(specs), solo_runs(specs)
+    expected = []
+    for run in solo:
+        torch.set_rng_state(run.agent.torch_generator.get_state())  # the solo run samples from the global one
+        collector = VectorCollector(make_vec_env(env, {}, hp.n_envs), run.agent.model, run.ctx, run.agent.seed)
+        expected.append(collector.collect(hp.n_steps, hp.gamma, hp.gae_lambda))
+    model = PackedActorCritic([run.agent for run in packed_runs])
+    lanes = [VectorCollector(make_vec_env(env, {}, hp.n_envs), run.agent.model, run.ctx, run.agent.seed)
+             for run in packed_runs]
+    got = collect_packed(model, lanes, [run.agent.torch_generator for run in packed_runs], hp.n_steps, hp.gamma,
+                         hp.gae_lambda)
+    for s, alone in enumerate(expected):
+        for name in ("observations", "actions", "log_probs", "values", "advantages", "returns", "valid"):
+            assert torch.equal(getattr(got, name)[s], getattr(alone, name)), name
+        assert packed_runs[s].ctx.timesteps == solo[s].ctx.timesteps
+        assert packed_runs[s].ctx.episodes == solo[s].ctx.episodes
+
+
+@pytest.mark.parametrize("env,overrides", [
+    ("CartPole-v1", {}),
+    ("CartPole-v1", {"ent_coef": 0.01, "clip_range_vf": 0.2, "target_kl": 0.002, "batch_size": 100}),
+    ("Pendulum-v1", {"n_steps": 64, "batch_size": 48}),
+])
+def test_one_update_matches_solo_updates(env, overrides):
+    specs = [spec(seed, env, hyperparameters=overrides) for seed in (0, 1, 2)]
+    solo, packed_runs = solo_runs(specs), solo_runs(specs)
+    hp = solo[0].agent.hp
+    rollouts = []
+    for run in solo:
+        collector = VectorCollector(make_vec_env(env, {}, hp.n_envs), run.agent.model, run.ctx, run.agent.seed)
+        rollouts.append(collector.collect(hp.n_steps, hp.gamma, hp.gae_lambda))
+    # Different real-transition counts per seed: the packed update pads their last minibatches.
+    assert len({int(r.valid.sum()) for r in rollouts}) > 1 or env == "Pendulum-v1"
+    clips, rates = [0.2, 0.15, 0.1], [1e-3, 8e-4, 5e-4]
+    expected = []
+    for run, rollout, clip, rate in zip(solo, rollouts, clips, rates, strict=True):
+        run.agent.set_learning_rate(rate)
+        expected.append(run.agent._update(rollout, clip, torch.Generator().manual_seed(run.agent.seed)))
+    model = PackedActorCritic([run.agent for run in packed_runs])
+    stacked = {name: torch.stack([getattr(r, name) for r in rollouts]) for name in rollouts[0]._fields}
+
+    class Rollout:
+        pass
+
+    rollout = Rollout()
+    rollout.__dict__.update(stacked)
+    got = update_packed(model, hp, rollout, torch.tensor(clips).unsqueeze(1), torch.tensor(rates),
+                        torch.tensor([True, True, True]), [torch.Generator().manual_seed(r.agent.seed)
+                                                           for r in packed_runs])
+    for s, (alone, run) in enumerate(zip(solo, packed_runs, strict=True)):
+        for mine, theirs in zip(run.agent.model.parameters(), alone.agent.model.parameters(), strict=True):
+            torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=2e-6)
+        for name, value in expected[s].items():
+            assert got[s][name] == pytest.approx(value, rel=1e-4, abs=1e-6), name
+
+
+def test_packed_adam_equals_torch_adam_and_skips_inactive_seeds():
+    torch.manual_seed(0)
+    specs = [spec(seed) for seed in (0, 1)]
+    solo, packed_runs = solo_runs(specs), solo_runs(specs)
+    model = PackedActorCritic([run.agent for run in packed_runs])
+    for run in solo:
+        run.agent.set_learning_rate(1e-3)
+    for step in range(5):
+        grads = [[torch.randn_like(p) for p in run.agent.model.parameters()] for run in solo]
+        active = torch.tensor([True, step % 2 == 0])
+        for s, run in enumerate(solo):
+            if active[s]:
+                for p, g in zip(run.agent.parameters, grads[s], strict=True):
+                    p.grad = g.clone()
+                clipped_adam_step(run.agent.optimizer, run.agent.parameters, 0.5)
+        flat = torch.stack([torch.cat([g.reshape(-1) for g in gs]) for gs in grads])
+        model.adam_step(flat, torch.tensor([1e-3, 1e-3]), active, 0.5, (0.9, 0.999), 1e-5)
+    for alone, run in zip(solo, packed_runs, strict=True):
+        for mine, theirs in zip(run.agent.model.parameters(), alone.agent.model.parameters(), strict=True):
+            torch.testing.assert_close(mine, theirs, rtol=1e-6, atol=1e-7)
+        # The packed seed's optimizer state is its own torch Adam's: its checkpoints hold it.
+        state = run.agent.optimizer.state_dict()["state"]
+        theirs = alone.agent.optimizer.state_dict()["state"]
+        assert float(state[0]["step"]) == float(theirs[0]["step"])
+        torch.testing.assert_close(state[0]["exp_avg"], theirs[0]["exp_avg"], rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("env", ["CartPole-v1", "Pendulum-v1"])
+def test_packed_evaluation_equals_each_seed_evaluated_alone(env):
+    specs = [spec(seed, env, eval=EvalConfig(every_timesteps=1000, episodes=4)) for seed in (0, 1, 2)]
+    runs = solo_runs(specs)
+    expected = [run._evaluate() for run in runs]
+    model = PackedActorCritic([run.agent for run in runs])
+    evaluations = [Evaluation(run.eval_envs, run.config.seed + EVAL_SEED_OFFSET) for run in runs]
+    assert evaluate_packed(model, [0, 1, 2], evaluations) == expected
+    assert evaluate_packed(model, [2, 0], [evaluations[2], evaluations[0]]) == [expected[2], expected[0]]
+
+
+def test_packed_seeds_learn_cartpole_and_end_on_their_own():
+    specs = [spec(seed, total_timesteps=100_000, stop_on_eval_return=475.0,
+                  eval=EvalConfig(every_timesteps=2500, episodes=10)) for seed in range(4)]
+    hooks = [Recorder() for _ in specs]
+    ended: list[int] = []
+    results = {}
+
+    def finished(i, result):
+        ended.append(i)
+        results[i] = result
+
+    run_packed_training(specs, hooks, [None] * len(specs), finished)
+    assert sorted(ended) == [0, 1, 2, 3]
+    assert all(results[i].solved for i in range(4)), {i: r.best_eval_return for i, r in results.items()}
+    steps = [results[i].timesteps for i in range(4)]
+    assert len(set(steps)) > 1  # each seed ended when it was solved, not when the pack did
+    for h in hooks:
+        assert [kind for kind, _, _ in h.checkpoints][-1] == "final"
+        assert h.returns()
+        # Each periodic evaluation is recorded at the step it fell due, as alone: the first past each
+        # multiple of 2,500.
+        evals = [t for kind, t, _ in h.metrics if kind == "eval"][:-1]  # the last one: the final evaluation
+        assert [t // 2500 for t in evals] == list(range(1, len(evals) + 1))
+
+
+def test_a_packed_checkpoint_resumes_alone_and_packed():
+    specs = [spec(seed, total_timesteps=3000) for seed in (0, 1)]
+    hooks = [Recorder() for _ in specs]
+    run_packed_training(specs, hooks, [None, None], lambda i, r: None)
+    kind, tensors, metadata = hooks[1].checkpoints[-1]
+    assert kind == "final" and metadata["context"]["timesteps"] >= 3000
+    # The checkpoint is an ordinary PPO checkpoint: it resumes alone ...
+    longer = specs[1].model_copy(update={"total_timesteps": 4000})
+    alone = Recorder()
+    result = run_training(longer, alone, (tensors, metadata))
+    assert result.timesteps >= 4000 and alone.returns()
+    # ... and packed, from the same weights and optimizer state.
+    runs = solo_runs([longer])
+    runs[0].agent.load_policy_tensors(tensors)
+    again = Recorder()
+    run_packed_training([longer], [again], [(tensors, metadata)], lambda i, r: None)
+    assert again.checkpoints[-1][2]["context"]["timesteps"] >= 4000
+    # Both continued the same sampling stream from the checkpoint: their first episodes agree.
+    assert again.returns()[:3] == alone.returns()[:3]
+
+
+# Through the service: real serve, real workers.
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    running = start_server(tmp_path_factory.mktemp("serve-packed"), workers=2)
+    yield running
+    running.stop()
+
+
+@pytest.fixture
+def client(server):
+    with Client(server.url, api_key=OPERATOR_KEY) as c:
+        yield c
+
+
+PACKED_JOB = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 6000,
+              "eval": {"every_timesteps": 2000, "episodes": 3}}
+
+
+@pytest.mark.timeout(240)
+def test_packed_group_trains_each_seed_as_its_own_job(client):
+    group = client.submit_group(seeds=[0, 1, 2], pack=3, **PACKED_JOB)
+    assert group.pack == 3
+    done = client.wait_group(group.id, timeout=180, poll_interval=0.2)
+    assert done.status["succeeded"] == 3, done.status
+    jobs = [client.get(job_id) for job_id in done.job_ids]
+    for job in jobs:  # claimed together, trained together
+        assert sorted(job.manifest["packed_with"]) == sorted(set(done.job_ids) - {job.id})
+    for job in jobs:
+        assert job.progress.timesteps >= 6000
+        evals = client.metrics(job.id, kind="eval")
+        assert [m.timestep for m in evals][:3] == sorted(m.timestep for m in evals)[:3] and len(evals) >= 3
+        kinds = {c.kind for c in client.checkpoints(job.id)}
+        assert "final" in kinds
+    # A packed seed's checkpoint acts like any other.
+    actions = client.predict(jobs[0].id, [[0.0, 0.0, 0.0, 0.0], [0.1, 0.0, -0.1, 0.0]], checkpoint="latest")
+    assert len(actions) == 2 and all(a in (0, 1) for a in actions)
+
+
+@pytest.mark.timeout(240)
+def test_cancel_one_packed_job_and_the_others_go_on(client):
+    group = client.submit_group(seeds=[0, 1], pack=2, **{**PACKED_JOB, "total_timesteps": 60_000})
+    deadline = time.monotonic() + 60
+    while client.get(group.job_ids[0]).status != "running":
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    client.cancel(group.job_ids[0])
+    client.wait_group(group.id, timeout=180, poll_interval=0.2)
+    assert client.get(group.job_ids[0]).status == "cancelled"
+    other = client.get(group.job_ids[1])
+    assert other.status == "succeeded" and other.progress.timesteps >= 60_000
+
+
+def test_pack_is_checked(client):
+    with pytest.raises(ValidationFailed) as refused:
+        client.submit_group(seeds=[0, 1], pack=2, agent="dqn", env="CartPole-v1", total_timesteps=1000)
+    assert "pack" in str(refused.value)
+    with pytest.raises(ValidationFailed) as refused:
+        client.submit_group(seeds=[0, 1], pack=0, **PACKED_JOB)
+    assert "pack" in str(refused.value)
+
+
+@pytest.mark.timeout(240)
+def test_a_sweep_packs_each_trials_seeds(client):
+    sweep = client.submit_sweep(job={**PACKED_JOB, "total_timesteps": 3000}, n_trials=2, method="random", n_seeds=2,
+                                pack=2, space={"learning_rate": {"type": "float", "low": 1e-4, "high": 1e-2,
+                                                                 "log": True}})
+    done = client.wait_sweep(sweep.id, timeout=180, poll_interval=0.2)
+    assert done.trial_counts["complete"] == 2
+    for trial in done.trials:
+        group = client.group(trial.group_id)
+        assert group.pack == 2 and group.status["succeeded"] == 2
+        for job_id in group.job_ids:
+            assert client.get(job_id).manifest["packed_with"] == [other for other in group.job_ids if other != job_id]
+    with pytest.raises(ValidationFailed) as refused:
+        client.submit_sweep(job={"agent": "dqn", "env": "CartPole-v1", "total_timesteps": 1000}, n_trials=2,
+                            method="random", n_seeds=2, pack=2,
+                            space={"learning_rate": {"type": "float", "low": 1e-4, "high": 1e-2}})
+    assert "pack" in str(refused.value)
+
+
+@pytest.mark.timeout(300)
+def test_packed_jobs_survive_kill_9_and_resume_from_their_checkpoints(tmp_path):
+    env = {"RLTRAIN_LEASE_SECONDS": "2", "RLTRAIN_METRICS_FLUSH_INTERVAL": "0.1", "RLTRAIN_WARM_UP": "false"}
+    server = start_server(tmp_path, workers=1, **env)
+    job = {**PACKED_JOB, "total_timesteps": 80_000, "checkpoint": {"every_timesteps": 5000}}
+    with Client(server.url, api_key=OPERATOR_KEY) as client:
+        group = client.submit_group(seeds=[0, 1, 2], pack=3, **job)
+        deadline = time.monotonic() + 120
+        while not all(any(c.kind == "periodic" for c in client.checkpoints(j)) for j in group.job_ids):
+            assert time.monotonic() < deadline, "the packed jobs wrote no periodic checkpoint"
+            time.sleep(0.2)
+    server.kill_all()
+    restarted = start_server(tmp_path, workers=1, **env)
+    try:
+        with Client(restarted.url, api_key=OPERATOR_KEY) as client:
+            done = client.wait_group(group.id, timeout=200, poll_interval=0.5)
+            assert done.status["succeeded"] == 3, done.status
+            for job_id in group.job_ids:
+                finished = client.get(job_id)
+                assert finished.attempts == 2 and finished.progress.timesteps >= 80_000
+                assert finished.last_resume is not None and finished.last_resume.checkpoint_id is not None
+                assert sorted(finished.manifest["packed_with"]) == sorted(set(group.job_ids) - {job_id})
+    finally:
+        restarted.stop()
