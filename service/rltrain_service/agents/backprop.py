@@ -58,16 +58,19 @@ def backward(layers: Layers, inputs: list[torch.Tensor], grad_output: torch.Tens
             grad = grad * (1.0 - x * x) if activation == "tanh" else grad * (x > 0)
 
 
-def forward_packed(layers: Layers, x: torch.Tensor, activation: str) -> tuple[torch.Tensor, list[torch.Tensor]]:
+def forward_packed(layers: Layers, x: torch.Tensor, activation: str,
+                   exact: bool = True) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """``forward`` for packed networks (``agents/packed.py``): S networks of one shape, each weight
     ``(S, out, in)`` and bias ``(S, out)``, on a batch ``(S, n, in)``; seed s's rows see only network s.
-    The same arithmetic as S calls of ``forward``, as one batched matrix product per layer."""
+    The same arithmetic as S calls of ``forward``, as one batched matrix product per layer. With
+    ``exact`` False, a one-output layer is batched too, and may differ from ``forward`` in the last bit
+    (the update, which is not bit for bit anyway, takes that)."""
     inputs = []
     h = x
     last = len(layers) - 1
     for i, (weight, bias) in enumerate(layers):
         inputs.append(h)
-        if weight.shape[1] == 1:
+        if exact and weight.shape[1] == 1:
             # One output (a critic's value, a one-dimensional action): ``addmm`` takes a matrix-vector
             # kernel here that sums in another order than the batched product; per seed, it is exact.
             h = torch.stack([torch.addmm(bias[s], h[s], weight[s].t()) for s in range(weight.shape[0])])

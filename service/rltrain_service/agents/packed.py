@@ -318,8 +318,8 @@ def _minibatch_gradients(model: PackedActorCritic, hp: Any, obs, actions, old_lo
                          mask: torch.Tensor) -> tuple[MinibatchTerms, torch.Tensor]:
     """``PPO._minibatch_gradients`` for every seed: the terms, and the gradient as one ``(S, P)`` tensor
     in the parameters' order."""
-    out, actor_inputs = backprop.forward_packed(model.actor_layers, obs, model.activation)
-    values, critic_inputs = backprop.forward_packed(model.critic_layers, obs, model.activation)
+    out, actor_inputs = backprop.forward_packed(model.actor_layers, obs, model.activation, exact=False)
+    values, critic_inputs = backprop.forward_packed(model.critic_layers, obs, model.activation, exact=False)
     log_std = model.log_std.unsqueeze(1) if model.log_std is not None else None
     grads = loss_gradients(hp, model.continuous, out, values.squeeze(-1), actions, old_log_probs, advantages,
                            returns, old_values, clip, log_std, one_hot, mask)
