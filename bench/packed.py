@@ -7,6 +7,7 @@ worker). The clock runs from the submit until every seed's job has ended; the ru
 sides see the same machine.
 
     python -m bench.packed [--repeats 3] [--seeds 8] [--pack 4] [--workers 2]
+    python -m bench.packed --in-process   # training alone, no service, no evaluation: S solo runs vs S packed
 """
 
 from __future__ import annotations
@@ -34,13 +35,39 @@ def group_wall(client, seeds: int, pack: int) -> tuple[float, dict[str, int], li
     return wall, done.status, best
 
 
+def in_process(sizes: tuple[int, ...] = (2, 4, 8), steps: int = 20_000) -> None:
+    """S seeds trained one after another against the same S packed, in this process, without evaluations:
+    what the batched model itself saves."""
+    from bench.agents import _spec
+    from rltrain_service.agents.base import NullHooks
+    from rltrain_service.agents.trainer import run_packed_training, run_training
+
+    run_training(_spec("ppo", "CartPole-v1", 0, None, 1, total_timesteps=2000), NullHooks())  # warm-up
+    for size in sizes:
+        specs = [_spec("ppo", "CartPole-v1", seed, None, 1, total_timesteps=steps) for seed in range(size)]
+        started = time.perf_counter()
+        for spec in specs:
+            run_training(spec, NullHooks())
+        solo = time.perf_counter() - started
+        started = time.perf_counter()
+        run_packed_training(specs, [NullHooks() for _ in specs], [None] * size, lambda i, result: None)
+        packed = time.perf_counter() - started
+        print(f"{size} seeds x {steps:,} steps, no evaluation: one after another {solo:.2f} s, packed {packed:.2f} s, "
+              f"ratio {packed / solo:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--pack", type=int, default=4)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--in-process", action="store_true", help="Only the in-process training comparison.")
     args = parser.parse_args()
+    if args.in_process:
+        print(f"machine: {machine()}")
+        in_process()
+        return
     from rltrain import Client
 
     walls: dict[int, list[float]] = {1: [], args.pack: []}

@@ -249,7 +249,9 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: PackedRollout, cli
     for _ in range(hp.n_epochs):
         if not bool(running.any()):
             break
-        orders = [index[torch.randperm(index.numel(), generator=g)] for index, g in zip(indexes, shuffles, strict=True)]
+        # A seed whose epochs have ended draws no permutation, as alone it would not.
+        orders = [index[torch.randperm(index.numel(), generator=g)] if bool(going) else index
+                  for index, g, going in zip(indexes, shuffles, running, strict=True)]
         batches = max(-(-order.numel() // B) for order in orders)
         width = batches * B
         # Padding repeats a seed's first sample (masked out): real numbers, so 0 * padding stays 0.
