@@ -69,6 +69,16 @@ def test_list_paginates_with_cursor_and_filters(api):
     assert api.get(f"{API}/jobs", params={"status": "bogus"}).status_code == 422
 
 
+def test_list_filters_by_tag(api):
+    tagged = submit(api, tags=["sweep-a", "baseline"]).json()["id"]
+    other = submit(api, tags=["sweep-b"]).json()["id"]
+    submit(api)
+    assert [j["id"] for j in api.get(f"{API}/jobs", params={"tag": "baseline"}).json()["data"]] == [tagged]
+    assert [j["id"] for j in api.get(f"{API}/jobs", params={"tag": "sweep-b"}).json()["data"]] == [other]
+    assert api.get(f"{API}/jobs", params={"tag": "sweep"}).json()["data"] == []  # whole tags only
+    assert api.get(f"{API}/jobs", params={"tag": "x" * 65}).status_code == 422
+
+
 def test_cancel_queued_then_finished_is_409(api):
     job_id = submit(api).json()["id"]
     response = api.post(f"{API}/jobs/{job_id}/cancel")

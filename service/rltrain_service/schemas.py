@@ -109,6 +109,20 @@ class MetricsPublic(BaseModel):
     next_after: int | None
 
 
+class SeriesPublic(BaseModel):
+    """One metric as a chart draws it (``GET /jobs/{id}/series``)."""
+
+    kind: Literal["episode", "train", "eval"]
+    metric: str
+    timestep: list[int]
+    value: list[float] = Field(..., description="Each point, or its bucket's mean when downsampled.")
+    min: list[float] = Field(..., description="The bucket's smallest value (the point itself when not downsampled).")
+    max: list[float] = Field(..., description="The bucket's largest value.")
+    points: int = Field(..., description="How many points the metric has in all.")
+    downsampled: bool
+    last_seq: int = Field(..., description="The newest event read: follow the events WebSocket after it.")
+
+
 class EventPublic(BaseModel):
     """One entry of a job's event log, as the events WebSocket sends it."""
 

@@ -11,7 +11,8 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
-from sqlalchemy import Select, func, select
+from sqlalchemy import Select, cast, exists, func, select
+from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -161,7 +162,7 @@ def newest_first(db: Database, model: type[R], query: Select[Any], limit: int,
 
 
 def list_jobs(db: Database, *, owner: str, status: str | None, agent: str | None, env: str | None,
-              limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
+              limit: int, cursor: str | None, tag: str | None = None) -> tuple[list[Job], str | None]:
     """The owner's jobs, newest first; ``next_cursor`` continues after the last job returned."""
     query = select(Job).where(Job.owner == owner)
     if status:
@@ -170,7 +171,17 @@ def list_jobs(db: Database, *, owner: str, status: str | None, agent: str | None
         query = query.where(Job.agent == agent)
     if env:
         query = query.where(Job.env == env)
+    if tag:
+        query = query.where(_tagged(db, tag))
     return newest_first(db, Job, query, limit, cursor)
+
+
+def _tagged(db: Database, tag: str) -> Any:
+    """Whether the job's spec lists ``tag`` among its tags, in the database's own JSON functions."""
+    if db.engine.dialect.name == "postgresql":
+        return cast(Job.spec["tags"], JSONB).contains([tag])
+    tags = func.json_each(Job.spec, "$.tags").table_valued("value")
+    return exists(select(1).select_from(tags).where(tags.c.value == tag))
 
 
 def request_cancel(db: Database, job_id: str, owner: str | None = None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
@@ -17,8 +18,9 @@ from rltrain_service.jobs import store
 from rltrain_service.jobs.events import event_public, events_after, metric_public
 from rltrain_service.jobs.manifest import cloned_request
 from rltrain_service.jobs.resolve import resolve_job
+from rltrain_service.jobs.series import read_series
 from rltrain_service.jobs.views import job_public
-from rltrain_service.schemas import EventsPublic, JobPublic, JobsPublic, MetricsPublic
+from rltrain_service.schemas import EventsPublic, JobPublic, JobsPublic, MetricsPublic, SeriesPublic
 from rltrain_service.settings import Settings
 from rltrain_service.spec import JobCreate, JobOverrides
 
@@ -90,12 +92,13 @@ def list_jobs(
     status: StatusFilter | None = None,
     agent: Annotated[str | None, Query(max_length=64)] = None,
     env: Annotated[str | None, Query(max_length=64)] = None,
+    tag: Annotated[str | None, Query(max_length=64, description="Only jobs with this tag.")] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: Annotated[str | None, Query(max_length=200)] = None,
 ) -> dict[str, Any]:
     """Jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
     jobs, next_cursor = store.list_jobs(db, owner=principal.user, status=status, agent=agent, env=env, limit=limit,
-                                        cursor=cursor)
+                                        cursor=cursor, tag=tag)
     return {"data": [job_public(j, settings.stale_after_seconds) for j in jobs], "next_cursor": next_cursor}
 
 
@@ -143,6 +146,24 @@ def get_metrics(
         events = events_after(session, job_id, after, limit + 1, type_="metric", kind=kind,
                               include_superseded=include_superseded)
     return _page(events, limit, metric_public)
+
+
+@router.get("/{job_id}/series", response_model=SeriesPublic, responses=errors(404))
+def get_series(
+    job_id: str,
+    db: DatabaseDep,
+    principal: PrincipalDep,
+    metric: Annotated[str, Query(min_length=1, max_length=100,
+                                 description="A value name: return, eval_return_mean, pg_loss, ...")],
+    kind: Literal["episode", "train", "eval"] = "episode",
+    max_points: Annotated[int, Query(ge=2, le=10_000)] = 2000,
+) -> dict[str, Any]:
+    """One metric of the job for a chart: every point, or, past ``max_points``, that many buckets of
+    consecutive points, each with its mean, min and max. Read it once, then follow the events WebSocket
+    from ``last_seq`` for the points that come next."""
+    store.get_job(db, job_id, principal.user)
+    series = read_series(db, job_id, kind, metric, max_points)
+    return {"kind": kind, "metric": metric, **dataclasses.asdict(series), "downsampled": series.downsampled}
 
 
 @router.get("/{job_id}/events", response_model=EventsPublic, responses=errors(404))

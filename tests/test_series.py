@@ -1,0 +1,81 @@
+"""GET /jobs/{id}/series: one metric for a chart, downsampled past max_points with each bucket's min
+and max (jobs/series.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rltrain_service.jobs.events import NewEvent, append_events
+from rltrain_service.jobs.series import downsample
+
+from .factories import add_job, gridworld_spec
+
+
+def reference(timesteps: list[int], values: list[float], max_points: int):
+    """Buckets of consecutive points by a plain loop: what downsample must give."""
+    n = len(values)
+    if n <= max_points:
+        return timesteps, values, values, values
+    out: tuple[list, list, list, list] = ([], [], [], [])
+    hi = 0
+    for b in range(max_points):  # as SQL's NTILE: the first n % max_points buckets hold one more
+        lo, hi = hi, hi + n // max_points + (1 if b < n % max_points else 0)
+        chunk = values[lo:hi]
+        out[0].append(timesteps[hi - 1])
+        out[1].append(sum(chunk) / len(chunk))
+        out[2].append(min(chunk))
+        out[3].append(max(chunk))
+    return out
+
+
+@pytest.mark.parametrize("n,max_points", [(0, 10), (5, 10), (10, 10), (11, 10), (1000, 7), (12345, 2000)])
+def test_downsample_keeps_each_buckets_mean_min_and_max(n, max_points):
+    rng = np.random.default_rng(n)
+    timesteps = np.cumsum(rng.integers(1, 50, n))
+    values = rng.normal(size=n)
+    got = downsample(timesteps, values, max_points)
+    want = reference(timesteps.tolist(), values.tolist(), max_points)
+    assert got.points == n and len(got.timestep) == min(n, max_points)
+    assert got.timestep == want[0] and got.min == want[2] and got.max == want[3]
+    assert got.value == pytest.approx(want[1])
+    assert got.downsampled == (n > max_points)
+    if n:
+        assert min(got.min) == values.min() and max(got.max) == values.max()  # no extreme is lost
+
+
+def test_series_equals_the_metrics_and_bounds_a_long_job(api, db, run_queue):
+    job_id = api.post("/api/v1/jobs", json=gridworld_spec(total_episodes=60)).json()["id"]
+    assert run_queue() == 1
+    series = api.get(f"/api/v1/jobs/{job_id}/series", params={"metric": "return"}).json()
+    metrics = api.get(f"/api/v1/jobs/{job_id}/metrics", params={"kind": "episode", "limit": 5000}).json()["data"]
+    assert series["points"] == len(metrics) == 60 and not series["downsampled"]
+    assert series["timestep"] == [m["timestep"] for m in metrics]
+    assert series["value"] == [m["values"]["return"] for m in metrics]
+    assert series["last_seq"] >= metrics[-1]["seq"]
+
+    long_job = add_job(db, owner="alice")
+    with db.write() as session:
+        append_events(session, long_job.id, [
+            NewEvent("metric", {"values": {"return": float(i % 97), "length": 1.0}}, kind="episode", timestep=i,
+                     episode=i) for i in range(1, 200_001)])
+    response = api.get(f"/api/v1/jobs/{long_job.id}/series", params={"metric": "return", "max_points": 2000})
+    body = response.json()
+    assert response.status_code == 200 and body["points"] == 200_000 and len(body["timestep"]) == 2000
+    assert body["downsampled"] and max(body["max"]) == 96.0 and min(body["min"]) == 0.0
+    assert body["timestep"][-1] == 200_000
+    # The database's buckets are downsample()'s, on the stored values.
+    reference = downsample(np.arange(1, 200_001), np.array([float(i % 97) for i in range(1, 200_001)]), 2000)
+    assert body["timestep"] == reference.timestep and body["min"] == reference.min and body["max"] == reference.max
+    assert body["value"] == pytest.approx(reference.value, rel=1e-12)
+
+
+def test_series_refuses_bad_input_and_other_owners(api, db):
+    job = add_job(db, owner="bob")
+    assert api.get(f"/api/v1/jobs/{job.id}/series", params={"metric": "return"}).status_code == 404
+    mine = add_job(db, owner="alice")
+    assert api.get(f"/api/v1/jobs/{mine.id}/series").status_code == 422  # metric is required
+    bad = api.get(f"/api/v1/jobs/{mine.id}/series", params={"metric": "return", "max_points": 1})
+    assert bad.status_code == 422 and "max_points" in bad.text
+    empty = api.get(f"/api/v1/jobs/{mine.id}/series", params={"metric": "nothing"}).json()
+    assert empty["points"] == 0 and empty["timestep"] == []
