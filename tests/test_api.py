@@ -180,7 +180,7 @@ def test_catalogue_lists_agents_and_envs_with_schemas(api):
 
 
 def test_health_and_openapi(api):
-    assert api.get("/healthz").json() == {"status": "ok", "database": "ok", "problem": None}
+    assert api.get("/healthz").json() == {"status": "ok", "database": "ok", "problem": None, "auth": True}
     assert api.get("/docs").status_code == 200
     schema = api.get("/openapi.json").json()
     assert f"{API}/jobs" in schema["paths"]

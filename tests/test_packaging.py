@@ -30,6 +30,11 @@ def test_a_wheel_install_creates_the_schema_with_its_own_migrations(tmp_path):
     assert "rltrain_service/migrations/script.py.mako" in names
     assert sorted(n.rsplit("/", 1)[1] for n in names if n.startswith("rltrain_service/migrations/versions/")) \
         == versions
+    # The dashboard's page, scripts and vendored chart library (with its licence).
+    static = REPO / "service" / "rltrain_service" / "dashboard" / "static"
+    assert {f"rltrain_service/dashboard/static/{p.relative_to(static)}" for p in static.rglob("*") if p.is_file()} \
+        <= set(names)
+    assert "rltrain_service/dashboard/static/vendor/uplot-1.6.32/LICENSE" in names
     # Unpacked on its own path, ahead of the checkout, it migrates a fresh database from what it carries.
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)

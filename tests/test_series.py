@@ -77,5 +77,19 @@ def test_series_refuses_bad_input_and_other_owners(api, db):
     assert api.get(f"/api/v1/jobs/{mine.id}/series").status_code == 422  # metric is required
     bad = api.get(f"/api/v1/jobs/{mine.id}/series", params={"metric": "return", "max_points": 1})
     assert bad.status_code == 422 and "max_points" in bad.text
+    for odd in ('a"b', "nul\x00", "a b", "$[0]"):
+        refused = api.get(f"/api/v1/jobs/{mine.id}/series", params={"metric": odd})
+        assert refused.status_code == 422 and "metric" in refused.text
     empty = api.get(f"/api/v1/jobs/{mine.id}/series", params={"metric": "nothing"}).json()
     assert empty["points"] == 0 and empty["timestep"] == []
+
+
+def test_stored_events_filter_by_type(api, run_queue):
+    job_id = api.post("/api/v1/jobs", json=gridworld_spec(total_episodes=30)).json()["id"]
+    assert run_queue() == 1
+    every = api.get(f"/api/v1/jobs/{job_id}/events", params={"limit": 5000}).json()["data"]
+    for kind in ("status", "metric", "checkpoint"):
+        only = api.get(f"/api/v1/jobs/{job_id}/events", params={"limit": 5000, "type": kind}).json()["data"]
+        assert only == [e for e in every if e["type"] == kind] and only
+    bad = api.get(f"/api/v1/jobs/{job_id}/events", params={"type": "nonsense"})
+    assert bad.status_code == 422 and "type" in bad.text

@@ -153,7 +153,7 @@ def test_the_api_answers_503_with_retry_after_while_the_lock_is_held(tmp_path, d
             outside.execute("ROLLBACK")
             outside.close()
         assert client.post(f"{API}/jobs", json=gridworld_spec()).status_code == 201
-        assert client.get("/healthz").json() == {"status": "ok", "database": "ok", "problem": None}
+        assert client.get("/healthz").json() == {"status": "ok", "database": "ok", "problem": None, "auth": True}
 
 
 @pytest.mark.parametrize("kind", ["disk_full", "read_only"])

@@ -155,6 +155,7 @@ class Health(_Model):
     status: str  # ok | unavailable
     database: str = "ok"  # ok | unreachable | unwritable
     problem: str | None = None
+    auth: bool = True  # whether the server asks for a key
 
 
 class PolicyTable(_Model):

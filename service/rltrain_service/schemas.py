@@ -196,6 +196,7 @@ class Health(BaseModel):
     database: Literal["ok", "unreachable", "unwritable"] = Field(
         ..., description="Whether the API can read and write its database (a write is probed).")
     problem: str | None = Field(None, description="What is wrong, when something is.")
+    auth: bool = Field(True, description="Whether the API asks for a key (false: serve --no-auth on loopback).")
 
 
 class SummaryPublic(BaseModel):

@@ -16,6 +16,7 @@ from rltrain_service.api.openapi import COMMON, install_offline_docs, install_op
 from rltrain_service.api.policy_cache import PolicyCache
 from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, exports, groups, jobs, sweeps
+from rltrain_service.dashboard import install_dashboard
 from rltrain_service.db.engine import Database
 from rltrain_service.db.health import check_database
 from rltrain_service.event_signal import listener_for
@@ -82,10 +83,12 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
         if not health.ok:
             response.status_code = 503
             response.headers["Retry-After"] = str(RETRY_AFTER_SECONDS)
-        return {"status": "ok" if health.ok else "unavailable", "database": health.state, "problem": health.problem}
+        return {"status": "ok" if health.ok else "unavailable", "database": health.state, "problem": health.problem,
+                "auth": settings.auth}
 
     install_openapi(app, settings)
     install_offline_docs(app)
+    install_dashboard(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(ServerTiming)
     return app

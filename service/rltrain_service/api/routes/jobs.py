@@ -153,7 +153,7 @@ def get_series(
     job_id: str,
     db: DatabaseDep,
     principal: PrincipalDep,
-    metric: Annotated[str, Query(min_length=1, max_length=100,
+    metric: Annotated[str, Query(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\-/]+$",
                                  description="A value name: return, eval_return_mean, pg_loss, ...")],
     kind: Literal["episode", "train", "eval"] = "episode",
     max_points: Annotated[int, Query(ge=2, le=10_000)] = 2000,
@@ -173,13 +173,15 @@ def get_events(
     principal: PrincipalDep,
     after: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=5000)] = 1000,
+    type: Annotated[Literal["status", "metric", "checkpoint", "log"] | None,
+                    Query(description="Only events of this type.")] = None,
     include_superseded: Annotated[bool, Query(description=SUPERSEDED_HELP)] = False,
 ) -> dict[str, Any]:
     """The stored events (status, metric, checkpoint, log) with ``seq`` greater than ``after``, as the
     events WebSocket sends them, without following; continue from ``next_after`` until it is null."""
     store.get_job(db, job_id, principal.user)
     with db.read() as session:
-        events = events_after(session, job_id, after, limit + 1, include_superseded=include_superseded)
+        events = events_after(session, job_id, after, limit + 1, type_=type, include_superseded=include_superseded)
     return _page(events, limit, event_public)
 
 
