@@ -203,6 +203,29 @@ def test_packed_seeds_learn_cartpole_and_end_on_their_own():
         assert [t // 2500 for t in evals] == list(range(1, len(evals) + 1))
 
 
+def test_a_seed_that_finishes_makes_room_for_the_next_one():
+    first, long = spec(0, total_timesteps=3000), spec(1, total_timesteps=12_000)
+    later = spec(2, total_timesteps=3000)
+    hooks = [Recorder(), Recorder(), Recorder()]
+    asked: list[int] = []
+    ended: list[int] = []
+    results = {}
+
+    def more(n):
+        asked.append(n)
+        return [(later, hooks[2], None)] if len(asked) == 1 else []
+
+    def finished(i, result):
+        ended.append(i)
+        results[i] = result
+
+    run_packed_training([first, long], hooks[:2], [None, None], finished, more)
+    # The third seed took the first's place and finished while the long one still trained.
+    assert ended == [0, 2, 1] and asked[0] == 1
+    assert results[2].timesteps >= 3000 and results[1].timesteps >= 12_000
+    assert hooks[2].returns() and hooks[2].checkpoints[-1][0] == "final"
+
+
 def test_a_packed_checkpoint_resumes_alone_and_packed():
     specs = [spec(seed, total_timesteps=3000) for seed in (0, 1)]
     hooks = [Recorder() for _ in specs]
@@ -261,6 +284,22 @@ def test_packed_group_trains_each_seed_as_its_own_job(client):
     # A packed seed's checkpoint acts like any other.
     actions = client.predict(jobs[0].id, [[0.0, 0.0, 0.0, 0.0], [0.1, 0.0, -0.1, 0.0]], checkpoint="latest")
     assert len(actions) == 2 and all(a in (0, 1) for a in actions)
+
+
+@pytest.mark.timeout(240)
+def test_a_packed_worker_takes_the_groups_next_seed_when_one_finishes(client):
+    # 2 workers, packs of 2, 5 seeds, each stopping once solved (at different steps): the fifth waits
+    # until a seed of either pack has finished, and takes its place beside the one still training.
+    group = client.submit_group(seeds=[0, 1, 2, 3, 4], pack=2, agent="ppo", env="CartPole-v1",
+                                total_timesteps=100_000, stop_on_eval_return=475.0,
+                                eval={"every_timesteps": 2500, "episodes": 10})
+    done = client.wait_group(group.id, timeout=180, poll_interval=0.2)
+    assert done.status["succeeded"] == 5, done.status
+    jobs = {job_id: client.get(job_id) for job_id in done.job_ids}
+    last = max(jobs.values(), key=lambda job: job.started_at)
+    partners = [jobs[other] for other in last.manifest["packed_with"]]
+    assert len(partners) == 1  # it joined a pack whose other seed was still training
+    assert partners[0].started_at < last.started_at < partners[0].finished_at
 
 
 @pytest.mark.timeout(240)

@@ -17,7 +17,7 @@ reference this follows step for step):
 - its own optimizer state (Adam's moments and step count), its own learning-rate and clip-range
   schedule (each seed's budget runs on its own step count) and its own gradient clipping;
 - its own end: a seed leaves the pack when its run is done (solved, budget spent, stopped), and the
-  others carry on without it.
+  others carry on without it (a seed of the group still queued may take its place: ``refill``).
 
 Each seed's ``PPO`` agent stays the one its checkpoints, evaluations and ``predict`` go through: its
 parameters and Adam moments are views of its row of the packed buffers, so a packed seed's checkpoint
@@ -118,6 +118,17 @@ class PackedActorCritic:
                 param.data = self.params[j][s]
                 agent.optimizer.state[param] = {"step": self.steps[s], "exp_avg": exp_avg[j][s],
                                                 "exp_avg_sq": exp_avg_sq[j][s]}
+
+    def add(self, agents: list[PPO]) -> None:
+        """Take more seeds into the pack (a queued seed of the group, claimed as another finished), each
+        with its own parameters and Adam state."""
+        more = PackedActorCritic(agents)
+        self.agents = [*self.agents, *agents]
+        self.flat = torch.cat([self.flat, more.flat])
+        self.exp_avg = torch.cat([self.exp_avg, more.exp_avg])
+        self.exp_avg_sq = torch.cat([self.exp_avg_sq, more.exp_avg_sq])
+        self.steps = torch.cat([self.steps, more.steps])
+        self._bind()
 
     def keep(self, seeds: list[int]) -> None:
         """Drop every seed but ``seeds`` (positions in the pack). The dropped seeds' models keep their
@@ -351,6 +362,7 @@ class _Lane:
 
     position: int
     collector: VectorCollector
+    agent: PPO
     sampling: torch.Generator
     shuffling: torch.Generator
     evaluation: Evaluation
@@ -395,41 +407,50 @@ def evaluate_packed(model: PackedActorCritic, rows: list[int], evaluations: list
                                                                                         strict=True)]
 
 
+#: What ``refill`` hands ``learn_packed``: more seeds, set up, to train with the others.
+Refill = Callable[[int], list[tuple[PPO, TrainingContext, Evaluation]]]
+
+
 def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations: list[Evaluation],
-                 on_done: Callable[[int], None]) -> None:
+                 on_done: Callable[[int], None], refill: Refill | None = None) -> None:
     """Train every seed until its context is done, as ``PPO.learn`` would alone; call ``on_done(i)`` (i:
-    the seed's position in ``agents``) as each one finishes, while the others go on.
+    the seed's position in ``agents``, then in the order ``refill`` gave more) as each one finishes,
+    while the others go on. ``refill(n)``, asked when n seeds have left the pack, may give up to n more
+    (the group's queued seeds), so the pack stays full while its group has work.
 
     Periodic evaluations that fall due during a rollout run after it, every such seed's together
     (``evaluate_packed``), before the update: the policy has not changed meanwhile, so each gives the
     numbers it would have given at its timestep, where its metric is recorded. (Its ``best``
     checkpoint holds the counters of the end of that rollout, with the same weights.)"""
     hp = agents[0].hp
-    for agent in agents[1:]:
+    seen: list[PPO] = []
+
+    def lane(position: int, agent: PPO, ctx: TrainingContext, evaluation: Evaluation) -> _Lane | None:
         if agent.hp != hp:
             raise ValueError("packed seeds must share their hyperparameters")
-    lanes: list[_Lane] = []
-    for i, (agent, ctx) in enumerate(zip(agents, contexts, strict=True)):
+        seen.append(agent)
         if ctx.done:
-            on_done(i)
-            continue
+            on_done(position)
+            return None
         if agent.torch_generator is None:
             raise ValueError("a packed seed needs its own torch generator (take_global_generator)")
         ctx.defer_evaluations = True
         envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, hp.n_envs)
-        lanes.append(_Lane(i, VectorCollector(envs, agent.model, ctx, ctx.env_seed(agent.seed)),
-                           agent.torch_generator, torch.Generator().manual_seed(agent.seed), evaluations[i]))
-    if not lanes:
-        return
-    model = PackedActorCritic([agents[lane.position] for lane in lanes])
+        return _Lane(position, VectorCollector(envs, agent.model, ctx, ctx.env_seed(agent.seed)), agent,
+                     agent.torch_generator, torch.Generator().manual_seed(agent.seed), evaluation)
+
+    lanes = [made for made in (lane(i, a, c, e) for i, (a, c, e) in enumerate(zip(agents, contexts, evaluations,
+                                                                                    strict=True))) if made]
+    model = PackedActorCritic([lane.agent for lane in lanes]) if lanes else None
     try:
         while lanes:
-            ctxs = [contexts[lane.position] for lane in lanes]
+            assert model is not None
+            ctxs = [lane.collector.ctx for lane in lanes]
             remaining = [1.0 - ctx.budget_used for ctx in ctxs]
             lr = [hp.learning_rate * (r if hp.anneal_lr else 1.0) for r in remaining]
             clip = [hp.clip_range * (r if hp.anneal_clip_range else 1.0) for r in remaining]
-            for lane, rate in zip(lanes, lr, strict=True):
-                agents[lane.position].set_learning_rate(rate)  # what the seed's checkpoints record
+            for current, rate in zip(lanes, lr, strict=True):
+                current.agent.set_learning_rate(rate)  # what the seed's checkpoints record
             rollout = collect_packed(model, [lane.collector for lane in lanes], [lane.sampling for lane in lanes],
                                      hp.n_steps, hp.gamma, hp.gae_lambda)
             _run_pending_evaluations(model, lanes, ctxs)
@@ -443,17 +464,26 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
             stay = [k for k, ctx in enumerate(ctxs) if not ctx.done]
             if len(stay) == len(lanes):
                 continue
-            for k, lane in enumerate(lanes):
+            for k, current in enumerate(lanes):
                 if k not in stay:
-                    lane.collector.envs.close()
+                    current.collector.envs.close()
                     ctxs[k].defer_evaluations = False  # its final evaluation runs at once
-                    on_done(lane.position)
+                    on_done(current.position)
+            freed = len(lanes) - len(stay)
             lanes = [lanes[k] for k in stay]
             if stay:
                 model.keep(stay)
+            joining = [made for made in (lane(len(seen), a, c, e) for a, c, e in (refill(freed) if refill else []))
+                       if made]
+            if joining:
+                if lanes:
+                    model.add([j.agent for j in joining])
+                else:
+                    model = PackedActorCritic([j.agent for j in joining])
+                lanes += joining
     finally:
-        for lane in lanes:
-            lane.collector.envs.close()
+        for current in lanes:
+            current.collector.envs.close()
 
 
 def _run_pending_evaluations(model: PackedActorCritic, lanes: list[_Lane], ctxs: list[TrainingContext]) -> None:

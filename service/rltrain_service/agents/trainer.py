@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import platform
 from collections.abc import Callable
-from typing import Any, cast
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -140,29 +140,42 @@ def run_training(config: JobSpec, hooks: TrainingHooks,
         run.close()
 
 
+#: More runs for a pack with room: (spec, hooks, resume point) of each, as ``run_packed_training`` takes.
+MoreRuns = Callable[[int], list[tuple[JobSpec, TrainingHooks, tuple[dict[str, np.ndarray], dict[str, Any]] | None]]]
+
+
 def run_packed_training(configs: list[JobSpec], hooks: list[TrainingHooks],
                         resumes: list[tuple[dict[str, np.ndarray], dict[str, Any]] | None],
-                        on_finished: Callable[[int, TrainingResult], None]) -> None:
+                        on_finished: Callable[[int, TrainingResult], None], more: MoreRuns | None = None) -> None:
     """Train several seeds of one PPO spec packed into one batched model (``agents/packed.py``), each
     with its own hooks and resume point as ``run_training`` would; ``on_finished(i, result)`` is called
-    as each seed's run ends, while the others go on."""
+    as each seed's run ends, while the others go on (i: its position in ``configs``, then in the order
+    ``more`` gave further runs). ``more(n)``, asked when n seeds have left the pack, may give up to n
+    more runs to take their places."""
     from rltrain_service.agents.packed import Evaluation, learn_packed, take_global_generator
     from rltrain_service.agents.ppo import PPO
 
     runs: list[TrainingRun] = []
+
+    def set_up(config: JobSpec, run_hooks: TrainingHooks,
+               resume: tuple[dict[str, np.ndarray], dict[str, Any]] | None) -> tuple[PPO, TrainingContext, Evaluation]:
+        run = TrainingRun(config, run_hooks, resume)
+        runs.append(run)
+        if not isinstance(run.agent, PPO):
+            raise ValueError(f"agent '{config.agent}' cannot be packed")
+        take_global_generator(run.agent)
+        return run.agent, run.ctx, Evaluation(run.eval_envs, config.seed + EVAL_SEED_OFFSET)
+
+    def done(i: int) -> None:
+        on_finished(i, runs[i].finish())
+
+    def refill(n: int) -> list[tuple[PPO, TrainingContext, Evaluation]]:
+        return [set_up(*given) for given in (more(n) if more is not None else [])]
+
     try:
-        for config, run_hooks, resume in zip(configs, hooks, resumes, strict=True):
-            run = TrainingRun(config, run_hooks, resume)
-            runs.append(run)
-            if not isinstance(run.agent, PPO):
-                raise ValueError(f"agent '{config.agent}' cannot be packed")
-            take_global_generator(run.agent)
-
-        def done(i: int) -> None:
-            on_finished(i, runs[i].finish())
-
-        learn_packed([cast(PPO, run.agent) for run in runs], [run.ctx for run in runs],
-                     [Evaluation(run.eval_envs, run.config.seed + EVAL_SEED_OFFSET) for run in runs], done)
+        first = [set_up(*given) for given in zip(configs, hooks, resumes, strict=True)]
+        learn_packed([a for a, _, _ in first], [c for _, c, _ in first], [e for _, _, e in first], done,
+                     refill if more is not None else None)
     finally:
         for run in runs:
             run.close()

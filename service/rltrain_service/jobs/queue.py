@@ -95,24 +95,42 @@ def claim_next_job(db: Database, worker_id: str, lease_seconds: float,
         if job is None:
             return None
         claim = _claim(session, job, worker_id, lease_seconds, runtime)
-        pack = 1
-        if job.group_id is not None:
-            pack = session.scalar(select(Group.pack).where(Group.id == job.group_id)) or 1
+        if job.group_id is None:
+            return claim
+        pack = session.scalar(select(Group.pack).where(Group.id == job.group_id)) or 1
         if pack <= 1:
             return claim
-        siblings = session.scalars(
-            select(Job)
-            .where(Job.group_id == job.group_id, Job.status == JobStatus.QUEUED)
-            .order_by(Job.pk)
-            .limit(pack - 1)
-            .with_for_update(skip_locked=True)
-        ).all()
-        packed = tuple(_claim(session, sibling, worker_id, lease_seconds, runtime) for sibling in siblings)
-        if runtime is not None and packed:  # each job's manifest says which others it trained with
-            together = [job, *siblings]
-            for member in together:
-                member.runtime = {**runtime, "packed_with": [other.id for other in together if other is not member]}
+        packed = tuple(_claim_siblings(session, job.group_id, pack - 1, worker_id, lease_seconds, runtime,
+                                       partners=[job.id], also=[job]))
         return replace(claim, packed=packed)
+
+
+def claim_more_of_group(db: Database, group_id: str, n: int, worker_id: str, lease_seconds: float,
+                        runtime: dict[str, Any] | None, partners: list[str]) -> list[Claim]:
+    """Up to ``n`` more queued jobs of a packed group, for a worker whose pack has room again (a seed of
+    it has finished): each claimed as itself, its manifest naming ``partners``, the jobs it joins."""
+    if n <= 0:
+        return []
+    with db.write() as session:
+        return _claim_siblings(session, group_id, n, worker_id, lease_seconds, runtime, partners=partners)
+
+
+def _claim_siblings(session: Session, group_id: str, n: int, worker_id: str, lease_seconds: float,
+                    runtime: dict[str, Any] | None, partners: list[str], also: list[Job] | None = None) -> list[Claim]:
+    siblings = list(session.scalars(
+        select(Job)
+        .where(Job.group_id == group_id, Job.status == JobStatus.QUEUED)
+        .order_by(Job.pk)
+        .limit(n)
+        .with_for_update(skip_locked=True)
+    ).all())
+    claims = [_claim(session, sibling, worker_id, lease_seconds, runtime) for sibling in siblings]
+    if runtime is not None and siblings:  # each job's manifest says which others it trained with
+        together = [*(also or []), *siblings]
+        ids = [*partners, *(s.id for s in siblings)]
+        for member in together:
+            member.runtime = {**runtime, "packed_with": [other for other in ids if other != member.id]}
+    return claims
 
 
 def _claim(session: Session, job: Job, worker_id: str, lease_seconds: float,

@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 from sqlalchemy.exc import SQLAlchemyError
 
 from rltrain_service.agents.base import WORKER_BASELINE_BYTES, TrainingResult
-from rltrain_service.agents.trainer import run_packed_training, run_training
+from rltrain_service.agents.trainer import run_packed_training, run_training, runtime
 from rltrain_service.db.engine import Database
 from rltrain_service.db.faults import is_transient, public_reason, retry_transient
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
@@ -28,6 +28,7 @@ from rltrain_service.jobs.events import NewEvent
 from rltrain_service.jobs.queue import (
     Claim,
     LeaseLost,
+    claim_more_of_group,
     finish_job,
     heartbeat,
     load_claimed_job,
@@ -157,6 +158,8 @@ class _Started:
     hooks: JobHooks
     resume: tuple[dict[str, Any], dict[str, Any]] | None
     beat: Heartbeat
+    worker_id: str | None = None
+    group_id: str | None = None
 
     def stop_heartbeat(self) -> None:
         self.beat.finished.set()
@@ -179,7 +182,8 @@ def _start(db: Database, store: CheckpointStore, settings: Settings, claim: Clai
                   lambda: _record_resume(db, claim, job.last_seq, search))
     beat = Heartbeat(db, claim, settings, hooks, shutdown, job.running_seconds, spec.time_limit_seconds)
     beat.start()
-    return _Started(claim, spec, hooks, (resume.tensors, resume.metadata) if resume is not None else None, beat)
+    return _Started(claim, spec, hooks, (resume.tensors, resume.metadata) if resume is not None else None, beat,
+                    job.worker_id, job.group_id)
 
 
 def _memory_extra(settings: Settings, specs: list[JobSpec]) -> int:
@@ -208,8 +212,10 @@ def run_packed_attempt(db: Database, store: CheckpointStore, settings: Settings,
                        shutdown: threading.Event, limit_memory: bool = False) -> list[Outcome]:
     """``run_attempt`` for jobs of one packed group, trained together (``agents/packed.py``): each job is
     started, resumed, heartbeated and recorded as itself, and each ends (its status written) as soon as
-    its own run does, while the others train on. An error of the training itself fails every job still
-    training; a transient fault hands each of them back."""
+    its own run does, while the others train on; its place goes to the group's next queued job, claimed
+    then (``claims`` grows by those). An error of the training itself fails every job still training; a
+    transient fault hands each of them back."""
+    claims = list(claims)
     outcomes: dict[str, Outcome] = {}
     started: list[_Started] = []
     ended: set[int] = set()
@@ -221,20 +227,43 @@ def run_packed_attempt(db: Database, store: CheckpointStore, settings: Settings,
         outcomes[run.claim.job_id] = _guarded(db, store, settings, run.claim, shutdown,
                                               lambda: _ended(db, store, settings, run, result))
 
-    limit: int | None = None
-    try:
-        for claim in claims:
+    def start_all(batch: list[Claim]) -> list[_Started]:
+        fresh: list[_Started] = []
+        for claim in batch:
             def start(claim: Claim = claim) -> Outcome:
-                started.append(_start(db, store, settings, claim, shutdown))
+                fresh.append(_start(db, store, settings, claim, shutdown))
                 return Outcome(claim.job_id, JobStatus.RUNNING)
             outcome = _guarded(db, store, settings, claim, shutdown, start)
             if outcome.status != JobStatus.RUNNING:  # its lease was lost, or a fault handed it back
                 outcomes[claim.job_id] = outcome
+        started.extend(fresh)
+        return fresh
+
+    def more(n: int) -> list[Any]:  # (spec, hooks, resume point) of each job claimed
+        """The group's next queued jobs for the places that finished seeds left (none during a shutdown)."""
+        lead = started[0]
+        if shutdown.is_set() or lead.group_id is None or lead.worker_id is None:
+            return []
+        partners = [run.claim.job_id for i, run in enumerate(started) if i not in ended]
+        try:
+            batch = claim_more_of_group(db, lead.group_id, n, lead.worker_id, settings.lease_seconds, runtime(),
+                                        partners)
+        except Exception as exc:  # a passing fault: the pack trains on without them, and they stay queued
+            if not is_transient(exc):
+                raise
+            log.warning("could not claim more of group %s: %s", lead.group_id, public_reason(exc))
+            return []
+        claims.extend(batch)
+        return [(run.spec, run.hooks, run.resume) for run in start_all(batch)]
+
+    limit: int | None = None
+    try:
+        start_all(list(claims))
         if started:
             extra = _memory_extra(settings, [run.spec for run in started]) if limit_memory else None
             with memory_limit(extra) as limit:
                 run_packed_training([run.spec for run in started], [run.hooks for run in started],
-                                    [run.resume for run in started], finished)
+                                    [run.resume for run in started], finished, more)
     except Exception as exc:
         for i, run in enumerate(started):
             if i not in ended:
