@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from rltrain_service.db.engine import Database
 from rltrain_service.jobs.resolve import resolve_job
@@ -11,6 +12,8 @@ from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import create_job, get_job
 from rltrain_service.settings import Settings
 from rltrain_service.spec import CheckpointConfig, EvalConfig, JobCreate, JobSpec
+
+T = TypeVar("T")
 
 
 def gridworld_spec(**overrides: Any) -> dict[str, Any]:
@@ -42,3 +45,13 @@ def training_spec(agent: str, env: str, hyperparameters: dict[str, Any], *, seed
                    eval=EvalConfig(every_timesteps=eval_every, episodes=eval_episodes),
                    checkpoint=CheckpointConfig(every_timesteps=checkpoint_every,
                                                every_seconds=checkpoint_every_seconds), **options)
+
+
+def wait_until(predicate: Callable[[], T], timeout: float = 120.0, what: str = "the condition",
+               interval: float = 0.05) -> T:
+    """Poll ``predicate`` until it returns something true, and return that; fail after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not (result := predicate()):
+        assert time.monotonic() < deadline, f"{what} did not hold within {timeout} s"
+        time.sleep(interval)
+    return result

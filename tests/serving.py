@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 OPERATOR_KEY = "rlt_test-operator-key-for-e2e-at-least-32-chars"
@@ -94,3 +95,15 @@ class Server:
 
 def start_server(data_dir: Path, workers: int = 2, **extra_env: str) -> Server:
     return Server(data_dir, free_port(), workers, extra_env).start()
+
+
+def module_server(name: str, workers: int = 2, **extra_env: str):
+    """A module-scoped ``server`` fixture: one real ``serve`` (in a fresh data dir) for a module's tests."""
+
+    @pytest.fixture(scope="module")
+    def server(tmp_path_factory):
+        running = start_server(tmp_path_factory.mktemp(name), workers=workers, **extra_env)
+        yield running
+        running.stop()
+
+    return server

@@ -17,6 +17,7 @@ from sqlalchemy import select
 from rltrain import Client
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event, Job
+from tests.factories import wait_until
 from tests.serving import AUTH, OPERATOR_KEY, start_server
 
 pytestmark = pytest.mark.timeout(300)
@@ -35,14 +36,6 @@ def job_row(db: Database, job_id: str) -> Job:
 def events(db: Database, job_id: str) -> list[Event]:
     with db.read() as session:
         return list(session.scalars(select(Event).where(Event.job_id == job_id).order_by(Event.seq)))
-
-
-def wait_until(predicate, timeout=120.0, interval=0.05):
-    deadline = time.monotonic() + timeout
-    while not (result := predicate()):
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(interval)
-    return result
 
 
 def worker_pid(row: Job) -> int:

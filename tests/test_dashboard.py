@@ -14,7 +14,8 @@ from playwright import sync_api as playwright_api
 
 from rltrain_service.db.engine import Database
 from rltrain_service.jobs.events import NewEvent, append_events
-from tests.serving import OPERATOR_KEY, start_server
+from tests.factories import wait_until
+from tests.serving import OPERATOR_KEY, module_server, start_server
 
 CHROMIUM = "/usr/bin/chromium"
 AUTH = {"Authorization": f"Bearer {OPERATOR_KEY}"}
@@ -23,11 +24,7 @@ FAST = {"RLTRAIN_METRICS_FLUSH_INTERVAL": "0.1", "RLTRAIN_WARM_UP": "false"}
 pytestmark = pytest.mark.timeout(240)
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    running = start_server(tmp_path_factory.mktemp("serve-dashboard"), workers=2, **FAST)
-    yield running
-    running.stop()
+server = module_server("serve-dashboard", **FAST)
 
 
 @pytest.fixture(scope="module")
@@ -85,13 +82,8 @@ def screenshot(page, shots: Path, name: str) -> None:
     assert max(n for n, _ in colours) < 0.97 * image.width * image.height
 
 
-def until(check, timeout: float = 60, what: str = "the page") -> None:
-    """Poll ``check`` (reading the page) until it holds. Playwright's wait_for_function would evaluate a
-    string in the page, which the page's Content-Security-Policy rightly refuses."""
-    deadline = time.monotonic() + timeout
-    while not check():
-        assert time.monotonic() < deadline, f"{what} did not get there within {timeout} s"
-        time.sleep(0.05)
+# Waits on the page poll from here (wait_until): Playwright's wait_for_function would evaluate a string
+# in the page, which the page's Content-Security-Policy rightly refuses.
 
 
 def points(page, chart: str = "#chart-return") -> int:
@@ -105,13 +97,8 @@ def submit(http, **spec) -> str:
 
 
 def wait_for_status(http, job_id: str, status: str, timeout: float = 120) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        job = http.get(f"/jobs/{job_id}").json()
-        if job["status"] == status:
-            return job
-        assert time.monotonic() < deadline, f"{job_id} is {job['status']}, not {status}"
-        time.sleep(0.1)
+    return wait_until(lambda: (job := http.get(f"/jobs/{job_id}").json())["status"] == status and job, timeout,
+                      f"{job_id} {status}")
 
 
 def test_sign_in_refuses_a_wrong_key_and_takes_the_right_one(page, shots):
@@ -121,7 +108,7 @@ def test_sign_in_refuses_a_wrong_key_and_takes_the_right_one(page, shots):
     page.expected = ["status of 401 (Unauthorized)"]  # the browser logs the refusal of the wrong key
     page.fill("#api-key", "rlt_not-a-key-anyone-ever-issued-0000000000")
     page.click("#sign-in button[type=submit]")
-    until(lambda: "not accepted" in page.inner_text("#sign-in-error"), 10, "the wrong key's message")
+    wait_until(lambda: "not accepted" in page.inner_text("#sign-in-error"), 10, "the wrong key's message")
     screenshot(page, shots, "sign-in")
     page.fill("#api-key", OPERATOR_KEY)
     page.click("#sign-in button[type=submit]")
@@ -152,13 +139,13 @@ def test_a_running_ppo_jobs_chart_gains_points_and_ends_with_every_metric(page, 
     page.goto(f"/#/jobs/{job_id}")
     chart = page.locator("#chart-return")
     chart.wait_for()
-    until(lambda: points(page) > 0, 60, "the chart's first points")
+    wait_until(lambda: points(page) > 0, 60, "the chart's first points")
     first = points(page)
-    until(lambda: points(page) > first, 60, "a new point")
+    wait_until(lambda: points(page) > first, 60, "a new point")
     assert http.get(f"/jobs/{job_id}").json()["status"] == "running"  # it grew while the job trained
     page.wait_for_selector("#job-status[data-status='succeeded']", timeout=120_000)
     episodes = http.get(f"/jobs/{job_id}/metrics", params={"kind": "episode", "limit": 5000}).json()["data"]
-    until(lambda: points(page) == len(episodes), 10, f"{len(episodes)} points")
+    wait_until(lambda: points(page) == len(episodes), 10, f"{len(episodes)} points")
     assert page.locator("#chart-eval").count() == 1 and page.locator("#chart-pg_loss").count() == 1
     screenshot(page, shots, "job")
 
@@ -189,7 +176,7 @@ def test_the_submit_form_shows_a_422_beside_its_field_then_creates_the_job(page,
     page.fill("#hp-learning_rate", "-1")
     page.click("#submit-button")
     slot = page.locator(".field-error[data-field='hyperparameters.learning_rate']")
-    until(lambda: slot.inner_text() != "", 10, "the 422 beside the field")
+    wait_until(lambda: slot.inner_text() != "", 10, "the 422 beside the field")
     assert "greater than 0" in slot.inner_text()
     screenshot(page, shots, "submit")
     page.fill("#hp-learning_rate", "0.002")
@@ -256,10 +243,7 @@ def test_compare_overlays_jobs_and_a_group_and_a_sweep_have_their_pages(page, ht
         "job": {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 100, "eval": {"every_timesteps": 300}},
         "space": {"learning_rate": {"type": "float", "low": 0.05, "high": 0.5}}, "method": "random", "n_trials": 2,
         "n_seeds": 1, "max_concurrent": 2}).json()
-    deadline = time.monotonic() + 120
-    while http.get(f"/sweeps/{sweep['id']}").json()["status"] != "finished":
-        assert time.monotonic() < deadline
-        time.sleep(0.2)
+    wait_until(lambda: http.get(f"/sweeps/{sweep['id']}").json()["status"] == "finished", 120, "the sweep")
     page.goto(f"/#/sweeps/{sweep['id']}")
     page.wait_for_selector("#sweep-trials tbody tr")
     assert page.locator("#sweep-trials tbody tr").count() == 2

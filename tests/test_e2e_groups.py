@@ -14,7 +14,7 @@ import tarfile
 import pytest
 
 from rltrain import AsyncClient, Client, ValidationFailed
-from tests.serving import OPERATOR_KEY, REPO, start_server
+from tests.serving import OPERATOR_KEY, REPO, module_server
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -22,11 +22,7 @@ JOB = {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 120,
        "eval": {"every_timesteps": 300, "episodes": 3}}
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    running = start_server(tmp_path_factory.mktemp("serve-groups"), workers=2)
-    yield running
-    running.stop()
+server = module_server("serve-groups")
 
 
 @pytest.fixture

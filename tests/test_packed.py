@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -13,7 +11,7 @@ from rltrain_service.agents import backprop
 from rltrain_service.agents.base import NullHooks
 from rltrain_service.agents.common import clipped_adam_step
 from rltrain_service.agents.networks import mlp
-from rltrain_service.agents.onpolicy import VectorCollector
+from rltrain_service.agents.onpolicy import Rollout, VectorCollector
 from rltrain_service.agents.packed import (
     Evaluation,
     PackedActorCritic,
@@ -27,7 +25,8 @@ from rltrain_service.agents.trainer import EVAL_SEED_OFFSET, TrainingRun, run_pa
 from rltrain_service.envs.catalog import env_spaces, make_vec_env
 from rltrain_service.jobs.resolve import resolve_hyperparameters
 from rltrain_service.spec import CheckpointConfig, EvalConfig, JobSpec
-from tests.serving import OPERATOR_KEY, start_server
+from tests.factories import wait_until
+from tests.serving import OPERATOR_KEY, module_server, start_server
 
 
 def spec(seed: int, env: str = "CartPole-v1", **fields) -> JobSpec:
@@ -123,13 +122,7 @@ def test_one_update_matches_solo_updates(env, overrides):
         run.agent.set_learning_rate(rate)
         expected.append(run.agent._update(rollout, clip, torch.Generator().manual_seed(run.agent.seed)))
     model = PackedActorCritic([run.agent for run in packed_runs])
-    stacked = {name: torch.stack([getattr(r, name) for r in rollouts]) for name in rollouts[0]._fields}
-
-    class Rollout:
-        pass
-
-    rollout = Rollout()
-    rollout.__dict__.update(stacked)
+    rollout = Rollout(*(torch.stack(parts) for parts in zip(*rollouts, strict=True)))
     got = update_packed(model, hp, rollout, torch.tensor(clips).unsqueeze(1), torch.tensor(rates),
                         torch.tensor([True, True, True]), [torch.Generator().manual_seed(r.agent.seed)
                                                            for r in packed_runs])
@@ -249,11 +242,7 @@ def test_a_packed_checkpoint_resumes_alone_and_packed():
 
 # Through the service: real serve, real workers.
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    running = start_server(tmp_path_factory.mktemp("serve-packed"), workers=2)
-    yield running
-    running.stop()
+server = module_server("serve-packed")
 
 
 @pytest.fixture
@@ -305,10 +294,7 @@ def test_a_packed_worker_takes_the_groups_next_seed_when_one_finishes(client):
 @pytest.mark.timeout(240)
 def test_cancel_one_packed_job_and_the_others_go_on(client):
     group = client.submit_group(seeds=[0, 1], pack=2, **{**PACKED_JOB, "total_timesteps": 60_000})
-    deadline = time.monotonic() + 60
-    while client.get(group.job_ids[0]).status != "running":
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
+    wait_until(lambda: client.get(group.job_ids[0]).status == "running", 60, "the first job running")
     client.cancel(group.job_ids[0])
     client.wait_group(group.id, timeout=180, poll_interval=0.2)
     assert client.get(group.job_ids[0]).status == "cancelled"
@@ -351,10 +337,8 @@ def test_packed_jobs_survive_kill_9_and_resume_from_their_checkpoints(tmp_path):
     job = {**PACKED_JOB, "total_timesteps": 80_000, "checkpoint": {"every_timesteps": 5000}}
     with Client(server.url, api_key=OPERATOR_KEY) as client:
         group = client.submit_group(seeds=[0, 1, 2], pack=3, **job)
-        deadline = time.monotonic() + 120
-        while not all(any(c.kind == "periodic" for c in client.checkpoints(j)) for j in group.job_ids):
-            assert time.monotonic() < deadline, "the packed jobs wrote no periodic checkpoint"
-            time.sleep(0.2)
+        wait_until(lambda: all(any(c.kind == "periodic" for c in client.checkpoints(j)) for j in group.job_ids),
+                   120, "a periodic checkpoint of each packed job")
     server.kill_all()
     restarted = start_server(tmp_path, workers=1, **env)
     try:

@@ -41,6 +41,7 @@ learn as well as solo ones (the tests train four to solved).
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,12 +55,19 @@ from gymnasium import spaces
 from rltrain_service.agents import backprop
 from rltrain_service.agents.base import TrainingContext
 from rltrain_service.agents.common import encode_observations
-from rltrain_service.agents.onpolicy import VectorCollector, bootstrap_truncated, compute_gae
+from rltrain_service.agents.onpolicy import Rollout, VectorCollector, bootstrap_truncated, compute_gae
 from rltrain_service.agents.ppo import PPO, MinibatchTerms, approx_kl, loss_gradients, update_stats
 from rltrain_service.envs.catalog import make_vec_env
 
 #: The agents whose seeds can be packed.
 PACKABLE_AGENTS = ("ppo",)
+
+
+def unpackable_reason(agent: str) -> str | None:
+    """Why ``agent``'s seeds cannot be packed (the message of a 422 naming ``pack``), or None."""
+    if agent in PACKABLE_AGENTS:
+        return None
+    return f"agent '{agent}' cannot be packed (packing takes {', '.join(PACKABLE_AGENTS)}); use pack 1"
 
 
 class PackedActorCritic:
@@ -190,18 +198,11 @@ class PackedActorCritic:
         self.steps.copy_(steps)
 
 
-class PackedRollout:
-    """Every seed's rollout stacked: ``(S, steps * envs, ...)``, each seed's rows in its solo order."""
-
-    def __init__(self, observations, actions, log_probs, advantages, returns, values, valid):
-        self.observations, self.actions, self.log_probs = observations, actions, log_probs
-        self.advantages, self.returns, self.values, self.valid = advantages, returns, values, valid
-
-
 def collect_packed(model: PackedActorCritic, lanes: list[VectorCollector], generators: list[torch.Generator],
-                   n_steps: int, gamma: float, gae_lambda: float) -> PackedRollout:
+                   n_steps: int, gamma: float, gae_lambda: float) -> Rollout:
     """``VectorCollector.collect`` for every seed at once: one packed forward pass per step, then each
-    seed's own environments step with its actions."""
+    seed's own environments step with its actions. The ``Rollout``'s tensors have the seed dimension
+    first, ``(S, steps * envs, ...)``, each seed's rows in its solo order."""
     S, n = len(lanes), lanes[0].n
     obs_dim = lanes[0].obs.shape[1]
     observations = np.zeros((n_steps, S, n, obs_dim), dtype=np.float32)
@@ -239,11 +240,11 @@ def collect_packed(model: PackedActorCritic, lanes: list[VectorCollector], gener
         tensor = tensor.reshape(n_steps, S, n, *tensor.shape[3:]) if tensor.dim() == 2 else tensor
         return tensor.transpose(0, 1).reshape(S, n_steps * n, *tensor.shape[3:])
 
-    return PackedRollout(per_seed(observations), per_seed(actions), per_seed(log_probs),
+    return Rollout(per_seed(observations), per_seed(actions), per_seed(log_probs),
                          per_seed(advantages), per_seed(returns), per_seed(values), per_seed(valid))
 
 
-def update_packed(model: PackedActorCritic, hp: Any, rollout: PackedRollout, clip: torch.Tensor, lr: torch.Tensor,
+def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: torch.Tensor, lr: torch.Tensor,
                   updating: torch.Tensor, shuffles: list[torch.Generator]) -> list[dict[str, float] | None]:
     """``PPO._update`` for every seed in ``updating`` (a bool per seed): the same epochs, minibatches and
     early stop, per seed; returns each updated seed's statistics (None for the others)."""
@@ -423,12 +424,12 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
     numbers it would have given at its timestep, where its metric is recorded. (Its ``best``
     checkpoint holds the counters of the end of that rollout, with the same weights.)"""
     hp = agents[0].hp
-    seen: list[PPO] = []
+    positions = itertools.count()  # each seed's position: the order it was given in
 
-    def lane(position: int, agent: PPO, ctx: TrainingContext, evaluation: Evaluation) -> _Lane | None:
+    def lane(agent: PPO, ctx: TrainingContext, evaluation: Evaluation) -> _Lane | None:
         if agent.hp != hp:
             raise ValueError("packed seeds must share their hyperparameters")
-        seen.append(agent)
+        position = next(positions)
         if ctx.done:
             on_done(position)
             return None
@@ -439,8 +440,7 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
         return _Lane(position, VectorCollector(envs, agent.model, ctx, ctx.env_seed(agent.seed)), agent,
                      agent.torch_generator, torch.Generator().manual_seed(agent.seed), evaluation)
 
-    lanes = [made for made in (lane(i, a, c, e) for i, (a, c, e) in enumerate(zip(agents, contexts, evaluations,
-                                                                                    strict=True))) if made]
+    lanes = [made for made in (lane(*given) for given in zip(agents, contexts, evaluations, strict=True)) if made]
     model = PackedActorCritic([lane.agent for lane in lanes]) if lanes else None
     try:
         while lanes:
@@ -473,8 +473,7 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
             lanes = [lanes[k] for k in stay]
             if stay:
                 model.keep(stay)
-            joining = [made for made in (lane(len(seen), a, c, e) for a, c, e in (refill(freed) if refill else []))
-                       if made]
+            joining = [made for made in (lane(*given) for given in (refill(freed) if refill else [])) if made]
             if joining:
                 if lanes:
                     model.add([j.agent for j in joining])

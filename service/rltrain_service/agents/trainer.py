@@ -152,7 +152,7 @@ def run_packed_training(configs: list[JobSpec], hooks: list[TrainingHooks],
     as each seed's run ends, while the others go on (i: its position in ``configs``, then in the order
     ``more`` gave further runs). ``more(n)``, asked when n seeds have left the pack, may give up to n
     more runs to take their places."""
-    from rltrain_service.agents.packed import Evaluation, learn_packed, take_global_generator
+    from rltrain_service.agents.packed import Evaluation, learn_packed, take_global_generator, unpackable_reason
     from rltrain_service.agents.ppo import PPO
 
     runs: list[TrainingRun] = []
@@ -162,7 +162,7 @@ def run_packed_training(configs: list[JobSpec], hooks: list[TrainingHooks],
         run = TrainingRun(config, run_hooks, resume)
         runs.append(run)
         if not isinstance(run.agent, PPO):
-            raise ValueError(f"agent '{config.agent}' cannot be packed")
+            raise ValueError(unpackable_reason(config.agent))
         take_global_generator(run.agent)
         return run.agent, run.ctx, Evaluation(run.eval_envs, config.seed + EVAL_SEED_OFFSET)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 
-from rltrain_service.agents.packed import PACKABLE_AGENTS
+from rltrain_service.agents.packed import unpackable_reason
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.jobs.resolve import estimate_job, gib, resolve_job
 from rltrain_service.settings import Settings
@@ -31,9 +31,8 @@ def resolve_group(request: GroupCreate, settings: Settings) -> list[JobSpec]:
     except ValidationFailed as exc:
         raise exc.under("job") from None
     if request.pack > 1:
-        if first.agent not in PACKABLE_AGENTS:
-            raise ValidationFailed.at(["pack"], f"agent '{first.agent}' cannot be packed (packing takes "
-                                                f"{', '.join(PACKABLE_AGENTS)}); use pack 1")
+        if (reason := unpackable_reason(first.agent)) is not None:
+            raise ValidationFailed.at(["pack"], reason)
         packed = min(request.pack, len(seeds)) * estimate_job(first).memory_bytes
         if packed > settings.max_job_memory_bytes:
             raise ValidationFailed.at(["pack"], f"{request.pack} packed seeds would need about {gib(packed)} in "

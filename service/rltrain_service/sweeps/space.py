@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from optuna.distributions import BaseDistribution, CategoricalDistribution, FloatDistribution, IntDistribution
 
-from rltrain_service.agents.packed import PACKABLE_AGENTS
+from rltrain_service.agents.packed import unpackable_reason
 from rltrain_service.agents.registry import get_agent_class
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.jobs.resolve import resolve_job
@@ -42,9 +42,8 @@ def check_sweep(request: SweepCreate, settings: Settings) -> None:
         resolve_job(base, settings)  # names an unknown agent, env or hyperparameter first
     except ValidationFailed as exc:
         raise exc.under("job") from None
-    if request.pack > 1 and request.job.agent not in PACKABLE_AGENTS:
-        raise ValidationFailed.at(["pack"], f"agent '{request.job.agent}' cannot be packed (packing takes "
-                                            f"{', '.join(PACKABLE_AGENTS)}); use pack 1")
+    if request.pack > 1 and (reason := unpackable_reason(request.job.agent)) is not None:
+        raise ValidationFailed.at(["pack"], reason)
     known = get_agent_class(request.job.agent).Hyperparameters.model_fields
     for name, dimension in request.space.items():
         if name not in known:

@@ -259,6 +259,12 @@ async function jobPage(jobId) {
   // Each chart holds what its series read held (up to its last_seq); the socket follows from the oldest
   // of those, and each chart takes only the points newer than its own read.
   const readUpTo = new Map();
+  const trainChart = (name, upTo) => { // one training statistic's chart, holding what came up to `upTo`
+    const chart = lineChart(charts, { id: `chart-${name}`, title: name });
+    readUpTo.set(chart, upTo);
+    trainCharts.set(name, chart);
+    return chart;
+  };
   try {
     const [returns, evalMean, evalStd, firstTrain] = await Promise.all([
       seriesOf("episode", "return"), seriesOf("eval", "eval_return_mean"), seriesOf("eval", "eval_return_std"),
@@ -269,11 +275,8 @@ async function jobPage(jobId) {
     readUpTo.set(evalChart, Math.min(evalMean.last_seq, evalStd.last_seq));
     const names = firstTrain.data.length ? Object.keys(firstTrain.data[0].values) : [];
     for (const name of TRAIN_METRICS.filter((n) => names.includes(n))) {
-      const chart = lineChart(charts, { id: `chart-${name}`, title: name });
       const series = await seriesOf("train", name);
-      chart.load(series);
-      readUpTo.set(chart, series.last_seq);
-      trainCharts.set(name, chart);
+      trainChart(name, series.last_seq).load(series);
     }
   } catch (error) {
     charts.append(problem(error));
@@ -312,11 +315,7 @@ async function jobPage(jobId) {
         evalChart.append(m.timestep, m.values.eval_return_mean, m.values.eval_return_std);
       } else if (m.kind === "train") {
         if (!trainCharts.size) { // the job's first training statistics, arrived live: their charts start now
-          for (const name of TRAIN_METRICS.filter((n) => n in m.values)) {
-            const chart = lineChart(charts, { id: `chart-${name}`, title: name });
-            readUpTo.set(chart, event.seq - 1);
-            trainCharts.set(name, chart);
-          }
+          for (const name of TRAIN_METRICS.filter((n) => n in m.values)) trainChart(name, event.seq - 1);
         }
         for (const [name, chart] of trainCharts) {
           if (name in m.values && fresh(chart)) chart.append(m.timestep, m.values[name]);

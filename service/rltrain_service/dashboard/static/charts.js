@@ -7,8 +7,16 @@ import { Smoother, smooth } from "./smoothing.js";
 
 const uPlot = window.uPlot;
 
-function color(name, fallback) {
+// A colour of the page's theme (style.css), so charts follow the light and the dark one.
+export function color(name, fallback) {
   return getComputedStyle(document.documentElement).getPropertyValue(name).trim() || fallback;
+}
+
+// Both axes in the theme's text and grid colours; the y axis wide enough for numbers like 40,000.
+export function themedAxes() {
+  const text = color("--text", "#111827");
+  const grid = color("--grid", "rgba(127,127,127,0.2)");
+  return [{ stroke: text, grid: { stroke: grid } }, { stroke: text, grid: { stroke: grid }, size: 64 }];
 }
 
 export function lineChart(parent, { id, title, smoothing = false, band = false }) {
@@ -57,8 +65,6 @@ export function lineChart(parent, { id, title, smoothing = false, band = false }
 
   const accent = color("--accent", "#2563eb");
   const muted = color("--muted", "#94a3b8");
-  const text = color("--text", "#111827");
-  const grid = color("--grid", "rgba(127,127,127,0.2)");
   const series = [{ label: "timestep" }, { label: smoothing ? "raw" : title, stroke: smoothing ? muted : accent, width: 1 }];
   if (smoothing) series.push({ label: "smoothed", stroke: accent, width: 2 });
   series.push({ label: band ? "+std" : "max", stroke: "transparent", points: { show: false } },
@@ -71,7 +77,7 @@ export function lineChart(parent, { id, title, smoothing = false, band = false }
     legend: { show: true },
     series,
     bands: [{ series: [upper, upper + 1], fill: color("--band", "rgba(37,99,235,0.15)") }],
-    axes: [{ stroke: text, grid: { stroke: grid } }, { stroke: text, grid: { stroke: grid }, size: 64 }],
+    axes: themedAxes(),
   };
   const plot = new uPlot(options, data(), canvasHolder);
   const resize = new ResizeObserver(() => plot.setSize({ width: Math.max(canvasHolder.clientWidth, 280), height: 220 }));

@@ -3,13 +3,10 @@
 // hyperparameter (#/sweeps/<id>), and the lists of groups and sweeps.
 
 import * as api from "./api.js";
+import { color, themedAxes } from "./charts.js";
 
 const uPlot = window.uPlot;
 const PALETTE = ["#2563eb", "#dc2626", "#16a34a", "#9333ea", "#ea580c", "#0891b2", "#ca8a04", "#db2777"];
-
-function color(name, fallback) {
-  return getComputedStyle(document.documentElement).getPropertyValue(name).trim() || fallback;
-}
 
 // One chart of several lines, each on its own timesteps (aligned with uPlot.join); `band`: the indexes
 // of two lines to fill between. Returns the uPlot instance (for destroy()).
@@ -24,8 +21,6 @@ export function overlay(parent, { id, title, lines, band = null, points = false 
   parent.append(figure);
   const tables = lines.map((line) => [line.x, line.y]);
   const data = tables.length ? uPlot.join(tables) : [[]];
-  const text = color("--text", "#111827");
-  const grid = color("--grid", "rgba(127,127,127,0.2)");
   const series = [{ label: "x" }, ...lines.map((line, i) => ({
     label: line.label, stroke: line.stroke || PALETTE[i % PALETTE.length], width: line.width ?? 2, spanGaps: true,
     ...(points ? { paths: () => null, points: { show: true, size: 7 } } : { points: { show: false } }),
@@ -33,7 +28,7 @@ export function overlay(parent, { id, title, lines, band = null, points = false 
   const options = {
     width: Math.max(holder.clientWidth || parent.clientWidth || 600, 280), height: 260,
     scales: { x: { time: false } }, series,
-    axes: [{ stroke: text, grid: { stroke: grid } }, { stroke: text, grid: { stroke: grid }, size: 64 }],
+    axes: themedAxes(),
     bands: band ? [{ series: [band[0] + 1, band[1] + 1], fill: color("--band", "rgba(37,99,235,0.15)") }] : [],
   };
   const plot = new uPlot(options, data, holder);
