@@ -33,6 +33,7 @@ class Server:
     workers: int
     extra_env: dict
     proc: subprocess.Popen | None = None
+    database: str | None = None  # a database URL (PostgreSQL); default SQLite under data_dir
 
     @property
     def url(self) -> str:
@@ -40,7 +41,7 @@ class Server:
 
     @property
     def database_url(self) -> str:
-        return f"sqlite:///{self.data_dir / 'rltrain.db'}"
+        return self.database or f"sqlite:///{self.data_dir / 'rltrain.db'}"
 
     def start(self, timeout: float = 60.0) -> Server:
         env = {
@@ -55,6 +56,8 @@ class Server:
             **self.extra_env,
         }
         env.pop("RLTRAIN_DATABASE_URL", None)
+        if self.database:
+            env["RLTRAIN_DATABASE_URL"] = self.database
         self.log = open(self.data_dir / "serve.log", "a")
         # its own session, so the test can kill serve and its workers together
         self.proc = subprocess.Popen(
@@ -93,8 +96,8 @@ class Server:
             self.log.close()
 
 
-def start_server(data_dir: Path, workers: int = 2, **extra_env: str) -> Server:
-    return Server(data_dir, free_port(), workers, extra_env).start()
+def start_server(data_dir: Path, workers: int = 2, database: str | None = None, **extra_env: str) -> Server:
+    return Server(data_dir, free_port(), workers, extra_env, database=database).start()
 
 
 def module_server(name: str, workers: int = 2, **extra_env: str):

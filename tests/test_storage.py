@@ -29,9 +29,9 @@ from .factories import add_job
 
 def test_schema_comes_from_alembic_at_head(db):
     tables = set(inspect(db.engine).get_table_names())
-    assert {"jobs", "events", "checkpoints", "api_keys", "alembic_version"} <= tables
+    assert {"jobs", "events", "checkpoints", "api_keys", "executors", "alembic_version"} <= tables
     with db.read() as session:
-        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0008"
+        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0009"
 
 
 def test_sqlite_runs_with_wal_busy_timeout_and_foreign_keys(tmp_path):

@@ -25,6 +25,12 @@ class CheckpointOptions(TypedDict, total=False):
     keep_last: int
 
 
+class ResourceOptions(TypedDict, total=False):
+    num_cpus: float
+    num_gpus: float
+    memory: int | None
+
+
 class JobFields(TypedDict, total=False):
     """The fields of a job submission (the server's ``JobCreate``), as ``submit()`` takes them; a test
     holds them equal to the server's OpenAPI document."""
@@ -43,6 +49,8 @@ class JobFields(TypedDict, total=False):
     tags: list[str]
     priority: int
     time_limit_seconds: float | None
+    resources: ResourceOptions
+    device: str
 
 
 class Progress(_Model):
@@ -104,6 +112,9 @@ class Job(_Model):
     stale_since: datetime | None = None  # running, but its worker stopped heartbeating at this time
     last_resume: ResumeInfo | None = None
     group_id: str | None = None  # the group this job is one seed of
+    resources: dict[str, Any] = {}  # num_cpus, num_gpus, memory (null: the job's estimate)
+    device: str = "auto"
+    queued_reason: str | None = None  # why a queued job waits: no node of any executor has what it asks for
     # what trains the job again the same way (manifest["job"] is a submit() body) and where it trained
     manifest: dict[str, Any] | None = None
 

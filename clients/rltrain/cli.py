@@ -30,6 +30,8 @@ SUBMIT_FLAGS = {
     "eval.every_timesteps": "--eval-every", "eval.episodes": "--eval-episodes",
     "stop_on_eval_return": "--stop-on-eval-return", "checkpoint.every_timesteps": "--checkpoint-every",
     "name": "--name", "priority": "--priority", "time_limit_seconds": "--time-limit", "tags": "--tag",
+    "resources.num_cpus": "--cpus", "resources.num_gpus": "--gpus", "resources.memory": "--memory",
+    "device": "--device",
 }
 
 console = Console()
@@ -135,6 +137,10 @@ def _job_options(command: Any) -> Any:
         click.option("--priority", type=int, default=None),
         click.option("--time-limit", type=float, default=None,
                      help="Fail the job after this many seconds of training."),
+        click.option("--cpus", type=float, default=None, help="resources.num_cpus (default 1)."),
+        click.option("--gpus", type=float, default=None, help="resources.num_gpus (fractions allowed; default 0)."),
+        click.option("--memory", type=int, default=None, help="resources.memory in bytes (default: the estimate)."),
+        click.option("--device", default=None, help="auto | cpu | cuda | cuda:N (default auto)."),
     ]
     for option in reversed(options):
         command = option(command)
@@ -144,7 +150,8 @@ def _job_options(command: Any) -> Any:
 def _job_fields(agent: str, env: str, hp: tuple[str, ...], env_kwargs: tuple[str, ...], timesteps: int | None,
                 episodes: int | None, eval_every: int | None, eval_episodes: int | None,
                 stop_on_eval_return: float | None, checkpoint_every: int | None, name: str | None,
-                tags: tuple[str, ...], priority: int | None, time_limit: float | None) -> dict[str, Any]:
+                tags: tuple[str, ...], priority: int | None, time_limit: float | None, cpus: float | None = None,
+                gpus: float | None = None, memory: int | None = None, device: str | None = None) -> dict[str, Any]:
     """The SDK's job fields from the options of ``_job_options``."""
     if timesteps is None and episodes is None:
         raise click.UsageError("give --timesteps or --episodes (or both): how long the job trains")
@@ -161,6 +168,11 @@ def _job_fields(agent: str, env: str, hp: tuple[str, ...], env_kwargs: tuple[str
                           if v is not None}
     if checkpoint_every is not None:
         fields["checkpoint"] = {"every_timesteps": checkpoint_every}
+    resources = {k: v for k, v in {"num_cpus": cpus, "num_gpus": gpus, "memory": memory}.items() if v is not None}
+    if resources:
+        fields["resources"] = resources
+    if device is not None:
+        fields["device"] = device
     return fields
 
 
@@ -244,6 +256,8 @@ def status(ctx: click.Context, job_id: str, as_json: bool) -> None:
     if job.stale_since:
         console.print(f"[yellow]its worker has not heartbeated since {job.stale_since:%Y-%m-%d %H:%M:%S} UTC[/yellow]: "
                       "the job goes back to the queue when its lease ends (a cancel lands at once)")
+    if job.queued_reason:
+        console.print(f"[yellow]waiting[/yellow]: {job.queued_reason}")
     resume = job.last_resume
     if resume is not None:
         skipped = f", {resume.corrupt_skipped} corrupt checkpoint(s) skipped" if resume.corrupt_skipped else ""

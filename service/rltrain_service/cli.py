@@ -38,8 +38,24 @@ def shown_url(url: str) -> str:
     return make_url(url).render_as_string(hide_password=True)
 
 
+def _executor_overrides(executor: str | None, ray_address: str | None) -> dict[str, Any]:
+    return {k: v for k, v in {"executor": executor, "ray_address": ray_address}.items() if v is not None}
+
+
+def _check_ray(settings: Settings) -> None:
+    """Exit non-zero, saying why, when the Ray executor is chosen and its cluster does not answer."""
+    if settings.executor != "ray":
+        return
+    from rltrain_service.worker.ray_executor import RayUnavailable, check_address
+
+    try:
+        check_address(settings.ray_address)
+    except RayUnavailable as exc:
+        raise click.ClickException(str(exc)) from None
+
+
 def serve(host: str | None = None, port: int | None = None, workers: int | None = None,
-          no_auth: bool = False) -> None:
+          no_auth: bool = False, executor: str | None = None, ray_address: str | None = None) -> None:
     """Upgrade the database, start the worker processes, then run the API until interrupted."""
     import uvicorn
 
@@ -52,9 +68,10 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
                                  if v is not None}
     if no_auth:
         overrides["auth"] = False
-    settings = Settings(**overrides)
+    settings = Settings(**overrides, **_executor_overrides(executor, ray_address))
     if not settings.auth and not is_loopback(settings.host):
         raise click.ClickException(f"refusing to serve {settings.host} without auth; --no-auth is for loopback only")
+    _check_ray(settings)
     upgrade_to_head(settings.resolved_database_url())
     db = Database(settings.resolved_database_url())
     try:
@@ -64,11 +81,15 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     if secret:
         print(f"rltrain: created an API key for user 'default' (shown once, saved to {settings.key_file}, "
               f"mode 0600; the CLI and SDK on this machine find it there):\n\n    {secret}\n", flush=True)
-    pool = WorkerPool(settings, settings.workers)
-    if settings.workers:
+    # The Ray executor's one claimer process keeps as many jobs in flight as the cluster has room for.
+    claimers = min(settings.workers, 1) if settings.executor == "ray" else settings.workers
+    pool = WorkerPool(settings, claimers)
+    if claimers:
         pool.start()
+    what = f"the Ray cluster at {settings.ray_address}" if settings.executor == "ray" and claimers else (
+        f"{claimers} worker(s)")
     print(f"rltrain: API on http://{settings.host}:{settings.port} (docs at /docs), "
-          f"{settings.workers} worker(s), auth {'on' if settings.auth else 'OFF'}, "
+          f"{what}, auth {'on' if settings.auth else 'OFF'}, "
           f"database {shown_url(settings.resolved_database_url())}", flush=True)
     app = create_app(settings, on_job_queued=pool.job_queued)
     # Events are small JSON messages: compressing each one for each socket cost the API more CPU than the
@@ -112,22 +133,50 @@ def _uvicorn_server(config: Any) -> Any:
     return Server(config)
 
 
-def worker(concurrency: int = 1) -> None:
-    """Run ``concurrency`` worker processes against the configured database until interrupted."""
+def worker(concurrency: int = 1, executor: str | None = None, ray_address: str | None = None) -> None:
+    """Run ``concurrency`` worker processes (or, with the Ray executor, one claimer that trains on the
+    cluster) against the configured database until interrupted."""
     from rltrain_service.worker.processes import WorkerPool
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    settings = Settings()
+    settings = Settings(**_executor_overrides(executor, ray_address))
+    _check_ray(settings)
     upgrade_to_head(settings.resolved_database_url())
-    pool = WorkerPool(settings, concurrency)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())  # noqa: B023 - one event for both
+    _stop_on_signals(stop)
+    if settings.executor == "ray":
+        _ray_claimer(settings, stop)
+        return
+    pool = WorkerPool(settings, concurrency)
     pool.start()
     print(f"rltrain: {concurrency} worker(s) on {shown_url(settings.resolved_database_url())}", flush=True)
     while not stop.wait(0.5):
         pass
     pool.stop()
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+
+
+def _ray_claimer(settings: Settings, stop: threading.Event) -> None:
+    """The Ray executor's claimer, in this process: it claims, Ray's nodes train."""
+    from rltrain_service.settings import load_plugins
+    from rltrain_service.worker.ray_executor import RayUnavailable
+    from rltrain_service.worker.runner import Worker
+
+    load_plugins(settings)
+    try:
+        claimer = Worker(settings, stop)
+    except RayUnavailable as exc:
+        raise click.ClickException(str(exc)) from None
+    # Joining the cluster installed Ray's own SIGTERM handler, which ends the process at once: take the
+    # signals back, so that a stop hands the running jobs back to the queue first.
+    _stop_on_signals(stop)
+    print(f"rltrain: claiming for the Ray cluster at {settings.ray_address} from "
+          f"{shown_url(settings.resolved_database_url())}", flush=True)
+    claimer.run()
 
 
 class NoDatabase(click.ClickException):
@@ -180,21 +229,33 @@ def keys(action: str, user: str | None = None, name: str | None = None, key_id: 
 
 # --- the click commands ----------------------------------------------------------------------------
 
+EXECUTOR_OPTION = click.option(
+    "--executor", type=click.Choice(["local", "ray"]), default=None,
+    help="Where jobs train: local worker processes (default) or a Ray cluster (RLTRAIN_EXECUTOR).")
+RAY_ADDRESS_OPTION = click.option(
+    "--ray-address", default=None, metavar="HOST:PORT",
+    help="The Ray cluster's head, for --executor ray (RLTRAIN_RAY_ADDRESS).")
+
 @click.command("serve")
 @click.option("--host", default=None, help="Interface to bind (default 127.0.0.1).")
 @click.option("--port", type=int, default=None, help="Port (default 8000).")
 @click.option("--workers", type=click.IntRange(0, 256), default=None, help="Worker processes to start (default 2).")
 @click.option("--no-auth", is_flag=True, help="No API keys (only when binding a loopback address).")
-def serve_command(host: str | None, port: int | None, workers: int | None, no_auth: bool) -> None:
-    """Run migrations, start the API and N worker processes on this machine."""
-    serve(host=host, port=port, workers=workers, no_auth=no_auth)
+@EXECUTOR_OPTION
+@RAY_ADDRESS_OPTION
+def serve_command(host: str | None, port: int | None, workers: int | None, no_auth: bool,
+                  executor: str | None, ray_address: str | None) -> None:
+    """Run migrations, start the API and N worker processes on this machine (or one claimer for a Ray cluster)."""
+    serve(host=host, port=port, workers=workers, no_auth=no_auth, executor=executor, ray_address=ray_address)
 
 
 @click.command("worker")
 @click.option("--concurrency", type=click.IntRange(1, 256), default=1, help="Worker processes to run.")
-def worker_command(concurrency: int) -> None:
+@EXECUTOR_OPTION
+@RAY_ADDRESS_OPTION
+def worker_command(concurrency: int, executor: str | None, ray_address: str | None) -> None:
     """Run workers only (more capacity, or other machines when the database is PostgreSQL)."""
-    worker(concurrency)
+    worker(concurrency, executor=executor, ray_address=ray_address)
 
 
 @click.group("keys")

@@ -60,6 +60,9 @@ class Manifest(BaseModel):
     packed_with: list[str] = Field([], description=(
         "The jobs of its packed group (pack > 1) its latest attempt trained with, as one batched model; "
         "[] when it trained alone."))
+    executor: str | None = Field(None, description="What ran the latest attempt: local or ray (null until claimed).")
+    node: dict[str, Any] | None = Field(
+        None, description="The Ray node the latest attempt ran on (node_id, host, pid); null on a local worker.")
 
 
 class JobPublic(JobSpec):
@@ -84,6 +87,9 @@ class JobPublic(JobSpec):
                           "back to the queue when its lease expires (a cancel lands at once).")
     last_resume: ResumeInfo | None = Field(None, description="Where the latest attempt resumed from.")
     group_id: str | None = Field(None, description="The group this job is one seed of (POST /groups).")
+    queued_reason: str | None = Field(
+        None, description="Why a queued job waits: no node of any running executor has what its resources ask "
+                          "for. Cleared when it is claimed.")
     manifest: Manifest | None = Field(None, description="What trains the job again the same way (POST "
                                                         "manifest.job to /jobs), and where it trained.")
 

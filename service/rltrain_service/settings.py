@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -44,6 +45,19 @@ class Settings(BaseSettings):
         description="On SIGTERM, `serve` lets requests finish for at most this long, then closes the connections "
                     "that linger; a second SIGTERM or SIGINT closes them at once (jobs are requeued either way).")
 
+    executor: Literal["local", "ray"] = Field(
+        "local", description="Where claimed jobs train: local (this machine's worker processes) or ray (an actor "
+                             "per job on the Ray cluster at ray_address; needs the [ray] extra).")
+    ray_address: str | None = Field(
+        None, description="The Ray cluster's address (host:port of its head, or ray://...) for executor ray; "
+                          "a loopback address keeps the cluster on loopback.")
+    ray_stop_grace_seconds: float = Field(
+        10.0, gt=0, le=600,
+        description="A Ray job asked to cancel or pause that is still training this long after is killed "
+                    "(ray.kill), and recorded cancelled or paused by the claimer.")
+    ray_placement_seconds: float = Field(
+        120.0, gt=0, le=3600,
+        description="A Ray actor that no node starts within this long is killed and its job goes back to the queue.")
     poll_interval: float = Field(0.5, gt=0, description="Seconds an idle worker waits between queue polls.")
     heartbeat_interval: float = Field(0.5, gt=0, description="Seconds between a worker's heartbeats.")
     lease_seconds: float = Field(30.0, gt=0, description="A claim expires this long after the last heartbeat.")

@@ -43,6 +43,22 @@ class CheckpointConfig(StrictModel):
     keep_last: int = Field(3, ge=1, le=100, description="Periodic checkpoints kept (best and final always are).")
 
 
+class Resources(StrictModel):
+    """What the executor must give the job: Ray reserves these on the node it places the job on; a local
+    worker runs a job only if its machine has them. A request no live executor could ever satisfy is a
+    422 (``jobs/capacity.py``)."""
+
+    num_cpus: float = Field(1.0, gt=0, le=1024, description="CPU cores (fractions allowed).")
+    num_gpus: float = Field(0.0, ge=0, le=64, description="GPUs (fractions allowed: 0.25 shares one GPU).")
+    memory: int | None = Field(
+        None, ge=2**20, le=2**50,
+        description="Bytes of memory; null: the job's own estimate (buffers, rollouts, the worker's baseline).")
+
+
+#: ``auto``: a GPU when the job's resources ask for one and the node has one, else the CPU.
+DEVICE_PATTERN = r"^(auto|cpu|cuda|cuda:[0-9]{1,2})$"
+
+
 class JobOptions(StrictModel):
     """Every option of a training job. ``hyperparameters`` and ``env_kwargs`` are validated per agent and env."""
 
@@ -65,6 +81,8 @@ class JobOptions(StrictModel):
     time_limit_seconds: float | None = Field(
         None, gt=0, le=30 * 86400, description="Fail the job (code timeout) after this much training time."
     )
+    resources: Resources = Field(default_factory=Resources, description="What the executor must give the job.")
+    device: str = Field("auto", pattern=DEVICE_PATTERN, description="auto | cpu | cuda | cuda:N.")
 
 
 class JobCreate(JobOptions):

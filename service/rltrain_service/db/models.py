@@ -112,6 +112,9 @@ class Job(Base):
     cancel_reason: Mapped[str | None] = mapped_column(String(64))
     # The group the job is one seed of (groups/store.py); None for a job submitted alone.
     group_id: Mapped[str | None] = mapped_column(ForeignKey("groups.id", ondelete="SET NULL"))
+    # Why a queued job is not claimed: no node of any live executor has what its resources ask for
+    # (jobs/capacity.py). Cleared when a worker claims it.
+    queued_reason: Mapped[str | None] = mapped_column(Text)
 
     __table_args__ = (
         Index("ix_jobs_queue", "status", "priority", "pk"),
@@ -263,6 +266,19 @@ class HealthProbe(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     checked_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+class Executor(Base):
+    """A claimer that is running (a local worker process, or the Ray executor's claimer) and the nodes it
+    places jobs on, each ``{"node_id", "num_cpus", "num_gpus", "memory"}`` (totals); renewed while it
+    runs (jobs/capacity.py)."""
+
+    __tablename__ = "executors"
+
+    id: Mapped[str] = mapped_column(String(200), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    nodes: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    seen_at: Mapped[datetime] = mapped_column(UTCDateTime)
 
 
 # The models' Core tables, typed (``Model.__table__`` is a FromClause to the type checker): the hot

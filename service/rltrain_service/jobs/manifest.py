@@ -34,6 +34,8 @@ def job_manifest(spec: dict[str, Any], runtime: dict[str, Any] | None) -> dict[s
         "service_version": (versions or {}).get("rltrain", __version__),
         # The jobs of its packed group it trained with last (agents/packed.py); [] when it trained alone.
         "packed_with": (runtime or {}).get("packed_with", []),
+        "executor": (runtime or {}).get("executor", "local" if runtime else None),
+        "node": (runtime or {}).get("node"),
     }
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import timedelta
 from typing import Any
@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import CHECKPOINTS, EVENTS, JOBS, Checkpoint, Event, Group, Job, utcnow
+from rltrain_service.jobs.capacity import Fit, Verdict
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus, change_status
@@ -76,22 +77,28 @@ def requeue_expired_leases(db: Database, max_attempts: int) -> list[str]:
     return moved
 
 
+#: How many of the queue's first jobs a claim looks through for one that its executor can place now.
+CLAIM_SCAN = 32
+
+#: Whether an executor can place a job (given its stored spec) now, later, or never (with why).
+Placement = Callable[[dict[str, Any]], Verdict]
+
+
 def claim_next_job(db: Database, worker_id: str, lease_seconds: float,
-                   runtime: dict[str, Any] | None = None) -> Claim | None:
-    """Take the highest-priority, oldest queued job, or return None when the queue is empty. ``runtime``
-    (what this worker trains with: library versions, device) is recorded on the job for its manifest.
+                   runtime: dict[str, Any] | None = None, placement: Placement | None = None) -> Claim | None:
+    """Take the highest-priority, oldest queued job that ``placement`` says the executor can run now, or
+    return None when there is none. ``runtime`` (what this worker trains with: library versions, device)
+    is recorded on the job for its manifest.
+
+    A job the executor cannot run now is passed over for the next (a smaller job runs while a larger one
+    waits for room); one it can never run (no node has what it asks for) stays queued with the reason
+    in ``queued_reason`` and a log event, written once.
 
     A job of a packed group (``groups.pack`` > 1) comes with up to ``pack - 1`` more of its group's
     queued jobs, each claimed as itself (its own lease, attempt and status), in ``Claim.packed``: the
     worker trains them together (``agents/packed.py``)."""
     with db.write() as session:
-        job = session.scalars(
-            select(Job)
-            .where(Job.status == JobStatus.QUEUED)
-            .order_by(Job.priority.desc(), Job.pk)
-            .limit(1)
-            .with_for_update(skip_locked=True)
-        ).first()
+        job = _first_placeable(session, placement)
         if job is None:
             return None
         claim = _claim(session, job, worker_id, lease_seconds, runtime)
@@ -103,6 +110,30 @@ def claim_next_job(db: Database, worker_id: str, lease_seconds: float,
         packed = tuple(_claim_siblings(session, job.group_id, pack - 1, worker_id, lease_seconds, runtime,
                                        partners=[job.id], also=[job]))
         return replace(claim, packed=packed)
+
+
+def _first_placeable(session: Session, placement: Placement | None) -> Job | None:
+    queued = (select(Job).where(Job.status == JobStatus.QUEUED).order_by(Job.priority.desc(), Job.pk)
+              .with_for_update(skip_locked=True))
+    if placement is None:
+        return session.scalars(queued.limit(1)).first()
+    # Read the candidates unlocked and lock only the one taken, so that concurrent claimers on
+    # PostgreSQL skip just that row, not the whole scan.
+    candidates = session.execute(
+        select(Job.pk, Job.id, Job.spec, Job.queued_reason).where(Job.status == JobStatus.QUEUED)
+        .order_by(Job.priority.desc(), Job.pk).limit(CLAIM_SCAN)).all()
+    for pk, job_id, spec, reason in candidates:
+        verdict = placement(spec)
+        if verdict.fit is Fit.NOW:
+            job = session.scalars(queued.where(Job.pk == pk)).first()
+            if job is not None:
+                return job
+        elif verdict.fit is Fit.NEVER and verdict.reason != reason:
+            session.execute(update(JOBS).where(Job.pk == pk, Job.status == JobStatus.QUEUED)
+                            .values(queued_reason=verdict.reason))
+            append_events(session, job_id, [NewEvent("log", {"level": "warning",
+                                                             "message": f"waiting: {verdict.reason}"})])
+    return None
 
 
 def claim_more_of_group(db: Database, group_id: str, n: int, worker_id: str, lease_seconds: float,
@@ -141,6 +172,7 @@ def _claim(session: Session, job: Job, worker_id: str, lease_seconds: float,
     job.lease_token = secrets.token_hex(16)
     job.lease_expires_at = now + timedelta(seconds=lease_seconds)
     job.heartbeat_at = now
+    job.queued_reason = None
     job.started_at = job.started_at or now
     if runtime is not None:
         job.runtime = runtime
@@ -166,6 +198,14 @@ def load_claimed_job(db: Database, claim: Claim) -> Job:
     if job is None or job.lease_token != claim.lease_token:
         raise LeaseLost(claim.job_id)
     return job
+
+
+def record_runtime(db: Database, claim: Claim, extra: dict[str, Any]) -> None:
+    """Add to where the held job trains (``jobs.runtime``, shown in its manifest): the node, say, once an
+    executor has placed it."""
+    with db.write() as session:
+        job = _held_job(session, claim)
+        job.runtime = {**(job.runtime or {}), **extra}
 
 
 @dataclass(frozen=True)

@@ -99,6 +99,17 @@ def _check_resources(spec: JobCreate, estimate: ResourceEstimate, settings: Sett
                                   f"checkpoint every {seconds:.1f} s or more")
 
 
+def _check_memory_request(spec: JobCreate, estimate: ResourceEstimate) -> None:
+    """A job may ask for more memory than its estimate, never less. (Null stays null in the spec: the
+    estimate of whatever the spec is, so that a clone with larger networks asks for more by itself.)"""
+    memory = spec.resources.memory
+    if memory is not None and memory < estimate.memory_bytes:
+        raise ValidationFailed.at(["resources", "memory"],
+                                  f"{gib(memory)} is less than the job needs: about {gib(estimate.memory_bytes)} "
+                                  f"({estimate.memory_what} and the worker's baseline); ask for at least "
+                                  f"{estimate.memory_bytes} bytes, or leave it null")
+
+
 def estimate_job(spec: JobSpec) -> ResourceEstimate:
     """The resources a resolved job needs (what submission checked, and its worker's memory limit)."""
     cls = get_agent_class(spec.agent)
@@ -144,6 +155,11 @@ def resolve_job(spec: JobCreate, settings: Settings) -> JobSpec:
     for loc, value in texts:
         if value is not None and (len(value) > 200 or any(ord(ch) < 32 for ch in value)):
             raise ValidationFailed.at(loc, "at most 200 printable characters")
+
+    _check_memory_request(spec, estimate)
+    if spec.device.startswith("cuda"):
+        raise ValidationFailed.at(["device"], f"'{spec.device}': training on CUDA is not available in this version "
+                                              "(every agent trains on the CPU); use auto or cpu")
 
     seed = spec.seed if spec.seed is not None else secrets.randbelow(2**31)
     return JobSpec.model_validate({**dict(spec), "env_kwargs": env_kwargs, "seed": seed,

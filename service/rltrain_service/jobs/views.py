@@ -73,6 +73,7 @@ def job_public(job: Job, stale_after_seconds: float) -> dict[str, Any]:
         "stale_since": stale_since(job, stale_after_seconds),
         "last_resume": job.last_resume,
         "group_id": job.group_id,
+        "queued_reason": job.queued_reason,
         "manifest": job_manifest(job.spec, job.runtime),
     }
 

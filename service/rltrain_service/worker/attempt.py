@@ -188,7 +188,8 @@ def _start(db: Database, store: CheckpointStore, settings: Settings, claim: Clai
 
 def _memory_extra(settings: Settings, specs: list[JobSpec]) -> int:
     """What a worker process may map beyond its baseline while it trains these jobs."""
-    need = sum(estimate_job(spec).memory_bytes - WORKER_BASELINE_BYTES for spec in specs)
+    need = sum(max(estimate_job(spec).memory_bytes, spec.resources.memory or 0) - WORKER_BASELINE_BYTES
+               for spec in specs)
     return max(need, 0) + settings.job_memory_headroom_bytes
 
 

@@ -93,7 +93,10 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     # under Worker.run_one than under run_training until this (docs/benchmarks.md).
     gc.collect()
     gc.freeze()
-    Worker(settings, shutdown, wakeup=wakeup, limit_memory=True).run()
+    worker = Worker(settings, shutdown, wakeup=wakeup, limit_memory=True)
+    for sig in (signal.SIGTERM, signal.SIGINT):  # again: the Ray executor's ray.init installs its own
+        signal.signal(sig, request_shutdown)
+    worker.run()
 
 
 class WorkerPool:

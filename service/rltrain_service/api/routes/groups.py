@@ -11,6 +11,7 @@ from rltrain_service.api.openapi import WITH_BODY, errors
 from rltrain_service.groups import store
 from rltrain_service.groups.resolve import resolve_group
 from rltrain_service.groups.view import group_public, metric_names, with_statistics
+from rltrain_service.jobs.capacity import check_placeable
 from rltrain_service.schemas import GroupPublic, GroupsPublic
 from rltrain_service.spec import GroupCreate
 
@@ -27,6 +28,7 @@ def create_group(
     """Queue one job per seed of one spec, all or nothing. The jobs count against the per-user active-job
     limit one by one; the request is one submission against the per-minute budget."""
     specs = resolve_group(body, settings)
+    check_placeable(db, specs[0], ["job"])
     with request.app.state.submission_limiter.admit(principal.user) as slot:
         group, jobs, created = store.create_group(db, body, specs, owner=principal.user,
                                                   idempotency_key=idempotency_key,

@@ -15,6 +15,7 @@ from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event
 from rltrain_service.errors import describe_pydantic_errors
 from rltrain_service.jobs import store
+from rltrain_service.jobs.capacity import check_placeable
 from rltrain_service.jobs.events import event_public, events_after, metric_public
 from rltrain_service.jobs.manifest import cloned_request
 from rltrain_service.jobs.resolve import resolve_job
@@ -70,8 +71,10 @@ def _submit(spec: JobCreate, db: Database, settings: Settings, user: str, reques
             response.headers["Location"] = f"/api/v1/jobs/{existing.id}"
             response.headers["Idempotent-Replayed"] = "true"
             return job_public(existing, settings.stale_after_seconds)
+    resolved = resolve_job(spec, settings)
+    check_placeable(db, resolved)
     with request.app.state.submission_limiter.admit(user) as slot:
-        job, created = store.create_job(db, spec, resolve_job(spec, settings), owner=user,
+        job, created = store.create_job(db, spec, resolved, owner=user,
                                         idempotency_key=idempotency_key,
                                         max_active=settings.max_active_jobs_per_user)
         if not created:

@@ -10,6 +10,7 @@ from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
 from rltrain_service.api.openapi import WITH_BODY, errors
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.groups.resolve import resolve_group
+from rltrain_service.jobs.capacity import check_placeable
 from rltrain_service.schemas import SweepPublic, SweepsPublic
 from rltrain_service.spec import SweepCreate
 from rltrain_service.sweeps import store
@@ -25,7 +26,8 @@ def create_sweep(body: SweepCreate, db: DatabaseDep, settings: SettingsDep, prin
                  idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict[str, Any]:
     """Start a sweep: the space is checked against the agent's hyperparameters first (422 naming the
     field), then trials start, at most ``max_concurrent`` at a time, each a group of ``seeds``."""
-    resolve_group(body.group_request(), settings)  # the seeds and the job, as each trial will submit them
+    specs = resolve_group(body.group_request(), settings)  # the seeds and the job, as each trial will submit them
+    check_placeable(db, specs[0], ["job"])
     check_sweep(body, settings)
     seeds = len(body.seeds) if body.seeds is not None else body.n_seeds or 0
     if body.max_concurrent * seeds > settings.max_active_jobs_per_user:
