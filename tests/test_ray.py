@@ -267,3 +267,22 @@ def test_sigterm_to_the_claimer_hands_its_running_job_back(server, cluster):
         httpx.post(f"{server.url}/api/v1/jobs/{job_id}/cancel", headers=AUTH)
     finally:
         claimer.stop()
+
+
+def test_serve_with_the_ray_executor_trains_on_the_cluster(tmp_path, cluster):
+    schema = _postgres_schema_url()
+    url = next(schema)
+    try:
+        server = Server(tmp_path, free_port(), 2, {**FAST, "RLTRAIN_EXECUTOR": "ray",
+                                                   "RLTRAIN_RAY_ADDRESS": cluster.address}, database=url).start()
+        try:
+            job_id = submit(server, total_timesteps=3000)
+            done = wait_until(lambda: (j := job(server, job_id))["status"] == "succeeded" and j, timeout=180,
+                              what="serve's Ray claimer runs the job")
+            assert done["manifest"]["executor"] == "ray" and done["manifest"]["node"]["node_id"]
+            assert "the Ray cluster at" in (tmp_path / "serve.log").read_text()
+        finally:
+            server.stop()
+            assert server.proc.returncode == 0
+    finally:
+        schema.close()

@@ -53,6 +53,9 @@ CONNECT_TIMEOUT_SECONDS = 5.0
 NODES_REFRESH_SECONDS = 2.0
 #: A warm actor that no job has reused for this long is ended, giving its node's resources back.
 IDLE_ACTOR_SECONDS = 30.0
+#: A node one of whose actors died is given no new job for this long (Ray may take longer than that to
+#: declare a vanished node dead; an actor that died for another reason costs its node this long idle).
+SUSPECT_NODE_SECONDS = 30.0
 
 
 class RayUnavailable(Exception):
@@ -186,25 +189,35 @@ class RayExecutor:
         self._idle: list[_Idle] = []
         self._nodes: list[Node] = []
         self._nodes_at = 0.0
+        self._suspect: dict[str, float] = {}  # node id -> when one of its actors died
 
     # --- where jobs fit -------------------------------------------------------------------------------
 
     def nodes(self) -> list[Node]:
+        """The cluster's live nodes, less those whose actors died a moment ago."""
         now = time.monotonic()
         if not self._nodes or now - self._nodes_at >= NODES_REFRESH_SECONDS:
             self._nodes = [Node(node["NodeID"], float(node["Resources"].get("CPU", 0.0)),
                                 float(node["Resources"].get("GPU", 0.0)), int(node["Resources"].get("memory", 0)))
                            for node in self.ray.nodes() if node.get("Alive")]
             self._nodes_at = now
-        return self._nodes
+        with self._lock:
+            self._suspect = {n: t for n, t in self._suspect.items() if now - t < SUSPECT_NODE_SECONDS}
+            suspect = set(self._suspect)
+        return [node for node in self._nodes if node.node_id not in suspect]
 
-    def _free(self) -> list[Need]:
+    def _actor_died(self, run: _Running) -> None:
+        if run.node_id:
+            with self._lock:
+                self._suspect[run.node_id] = time.monotonic()
+
+    def _free(self, nodes: list[Node]) -> list[Need]:
         """Each node's totals less what this claimer's busy actors on it hold (an idle one gives its room
         to the next job: reused, or ended first)."""
         with self._lock:
             running = list(self._running.values())
         free = []
-        for node in self.nodes():
+        for node in nodes:
             held = [r.need for r in running if r.node_id == node.node_id]
             free.append(Need(node.num_cpus - sum(n.num_cpus for n in held),
                              node.num_gpus - sum(n.num_gpus for n in held),
@@ -212,7 +225,8 @@ class RayExecutor:
         return free
 
     def _node_with_room(self, need: Need) -> str | None:
-        for node, free in zip(self.nodes(), self._free(), strict=True):
+        nodes = self.nodes()
+        for node, free in zip(nodes, self._free(nodes), strict=True):
             if not missing(need, free):
                 return node.node_id
         return None
@@ -231,7 +245,7 @@ class RayExecutor:
 
     def has_room(self) -> bool:
         self._end_idle(lambda idle: time.monotonic() - idle.since > IDLE_ACTOR_SECONDS)
-        return not self.shutdown.is_set() and any(free.num_cpus > 1e-9 for free in self._free())
+        return not self.shutdown.is_set() and any(free.num_cpus > 1e-9 for free in self._free(self.nodes()))
 
     # --- warm actors between jobs ---------------------------------------------------------------------
 
@@ -271,10 +285,16 @@ class RayExecutor:
             run.actor, run.node_id, run.where = warm.actor, warm.node_id, warm.where
         else:
             # Ray never restarts it nor retries its calls: the lease is the one recovery mechanism. A second
-            # thread of the actor takes stop() while run() trains.
+            # thread of the actor takes stop() while run() trains. It goes to the node this claimer counted
+            # it against (where it has room), unless Ray finds that node cannot start it, so that the
+            # count stays true; Ray holds the resources on whichever node starts it.
+            from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+            strategy = NodeAffinitySchedulingStrategy(run.node_id, soft=True) if run.node_id else "DEFAULT"
             run.actor = self.actor_class.options(num_cpus=need.num_cpus, num_gpus=need.num_gpus,
                                                  memory=need.memory, max_restarts=0, max_task_retries=0,
-                                                 max_concurrency=2).remote(self.settings_data)
+                                                 max_concurrency=2, scheduling_strategy=strategy,
+                                                 ).remote(self.settings_data)
         run.thread = threading.Thread(target=self._follow, args=(run,), name=f"ray-{claim.job_id}", daemon=True)
         with self._lock:
             self._running[claim.job_id] = run
@@ -326,8 +346,9 @@ class RayExecutor:
                     raise
         try:
             where = ray.get(ready)
-        except ray.exceptions.RayError as exc:
-            log.warning("job %s: its Ray actor did not start (%s); its lease will requeue it", claim.job_id, exc)
+        except ray.exceptions.RayError as exc:  # it never ran: the job goes back at once
+            self._actor_died(run)
+            self._hand_back(run, f"its Ray actor did not start ({type(exc).__name__})")
             return False
         return self._record_node(run, where)
 
@@ -355,6 +376,7 @@ class RayExecutor:
                 except ray.exceptions.RayError as exc:  # its node or process died: the lease takes over
                     log.warning("job %s: its Ray actor died (%s); its lease will requeue it", claim.job_id,
                                 type(exc).__name__)
+                    self._actor_died(run)
                     return False
                 return not run.stopping
             if self.shutdown.is_set():
