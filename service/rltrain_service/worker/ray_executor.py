@@ -26,6 +26,7 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -175,8 +176,10 @@ class _Idle:
 class RayExecutor:
     kind = "ray"
 
-    def __init__(self, db: Database, store: CheckpointStore, settings: Settings, shutdown: threading.Event):
+    def __init__(self, db: Database, store: CheckpointStore, settings: Settings, shutdown: threading.Event,
+                 on_room: Callable[[], None] | None = None):
         connect(settings.ray_address)
+        self.on_room = on_room  # called when an actor is done with its job: the claimer may take the next
         import ray
 
         self.ray = ray
@@ -257,11 +260,12 @@ class RayExecutor:
             self._kill_actor(idle.actor)
 
     def _take_idle(self, need: Need) -> _Idle | None:
-        """A warm actor with the same resources, if there is one; the others are ended, so that Ray can
-        give their room to the new actor."""
+        """A warm actor that holds at least what the job needs (the smallest such), if there is one; else
+        the idle ones are ended, so that Ray can give their room to the new actor."""
         alive = {node.node_id for node in self.nodes()}
         with self._lock:
-            match = next((idle for idle in self._idle if idle.need == need and idle.node_id in alive), None)
+            fitting = [idle for idle in self._idle if idle.node_id in alive and not missing(need, idle.need)]
+            match = min(fitting, key=lambda i: (i.need.num_gpus, i.need.num_cpus, i.need.memory), default=None)
             if match is not None:
                 self._idle.remove(match)
         if match is None:
@@ -281,8 +285,8 @@ class RayExecutor:
             return Outcome(claim.job_id, JobStatus.FAILED, error_code="training_error")
         run = _Running(claim, need, self._node_with_room(need) or "")
         warm = self._take_idle(need)
-        if warm is not None:
-            run.actor, run.node_id, run.where = warm.actor, warm.node_id, warm.where
+        if warm is not None:  # it holds what it was started with: that is what the job now holds
+            run.actor, run.node_id, run.where, run.need = warm.actor, warm.node_id, warm.where, warm.need
         else:
             # Ray never restarts it nor retries its calls: the lease is the one recovery mechanism. A second
             # thread of the actor takes stop() while run() trains. It goes to the node this claimer counted
@@ -320,6 +324,8 @@ class RayExecutor:
                 self._idle.append(_Idle(run.actor, run.need, run.node_id, run.where, time.monotonic()))
         if not keep:
             self._kill(run)
+        if self.on_room is not None:
+            self.on_room()
 
     def _placed(self, run: _Running) -> bool:
         """Wait until Ray starts the actor, heartbeating the job meanwhile; record its node. False: the job

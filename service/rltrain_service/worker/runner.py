@@ -38,7 +38,10 @@ class Worker:
         if executor is None and settings.executor == "ray":
             from rltrain_service.worker.ray_executor import RayExecutor
 
-            executor = RayExecutor(self.db, checkpoint_store(self.db), settings, self.shutdown)
+            if self.wakeup is None:  # woken when an actor is free for the next job, not only by the poll
+                self.wakeup = threading.Event()
+            executor = RayExecutor(self.db, checkpoint_store(self.db), settings, self.shutdown,
+                                   on_room=self.wakeup.set)
         self.executor: Executor = executor or LocalExecutor(self.db, checkpoint_store(self.db), settings,
                                                             self.shutdown, limit_memory=limit_memory)
         self._registered_at: float | None = None
