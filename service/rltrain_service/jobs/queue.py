@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import CHECKPOINTS, EVENTS, JOBS, Checkpoint, Event, Group, Job, utcnow
-from rltrain_service.jobs.capacity import Fit, Verdict
+from rltrain_service.jobs.capacity import NOW, Fit, Verdict
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.status import JobStatus, change_status
@@ -123,7 +123,10 @@ def _first_placeable(session: Session, placement: Placement | None) -> Job | Non
         select(Job.pk, Job.id, Job.spec, Job.queued_reason).where(Job.status == JobStatus.QUEUED)
         .order_by(Job.priority.desc(), Job.pk).limit(CLAIM_SCAN)).all()
     for pk, job_id, spec, reason in candidates:
-        verdict = placement(spec)
+        try:
+            verdict = placement(spec)
+        except Exception:  # a spec this service cannot size (its agent no longer installed): claim it, so
+            verdict = NOW  # that its attempt records why it fails, rather than leave it blocking the queue
         if verdict.fit is Fit.NOW:
             job = session.scalars(queued.where(Job.pk == pk)).first()
             if job is not None:

@@ -71,11 +71,7 @@ class LocalExecutor:
 
     def placement(self, spec: dict[str, Any]) -> Verdict:
         """One job at a time, in this process: a job fits if this machine has what it asks for."""
-        try:
-            need = need_from(spec)
-        except Exception:  # a spec this service cannot train: the attempt records why it fails
-            return NOW
-        lacks = missing(need, self.machine)
+        lacks = missing(need_from(spec), self.machine)
         if not lacks:
             return NOW
         return Verdict(Fit.NEVER, f"this worker's machine ({self.machine.node_id}) lacks {', '.join(lacks)}")

@@ -73,10 +73,6 @@ def _host_port(address: str) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
-def is_loopback(host: str) -> bool:
-    return host in ("localhost", "::1") or host.startswith("127.")
-
-
 def check_address(address: str | None) -> None:
     """Raise ``RayUnavailable`` unless something listens at the head's address (within a few seconds)."""
     if not address:
@@ -94,6 +90,8 @@ def connect(address: str | None) -> None:
     """Connect this process to the cluster as its driver, or raise ``RayUnavailable`` saying why."""
     check_address(address)
     assert address is not None
+    from rltrain_service.cli import is_loopback
+
     target = _host_port(address)
     if target is not None and is_loopback(target[0]):
         os.environ.setdefault(RAY_LOOPBACK_VARIABLE, "0")
@@ -235,10 +233,7 @@ class RayExecutor:
         return None
 
     def placement(self, spec: dict[str, Any]) -> Verdict:
-        try:
-            need = need_from(spec)
-        except Exception:  # a spec this service cannot train (an agent no longer installed): claim it, and
-            return NOW     # run() records why it fails, rather than leave it blocking the queue
+        need = need_from(spec)
         never = never_reason(need, self.nodes(), f"the Ray cluster at {self.address}")
         if never is not None:
             return Verdict(Fit.NEVER, never[1])
@@ -257,7 +252,7 @@ class RayExecutor:
             ending = [idle for idle in self._idle if which(idle)]
             self._idle = [idle for idle in self._idle if idle not in ending]
         for idle in ending:
-            self._kill_actor(idle.actor)
+            self._kill(idle.actor)
 
     def _take_idle(self, need: Need) -> _Idle | None:
         """A warm actor that holds at least what the job needs (the smallest such), if there is one; else
@@ -323,7 +318,7 @@ class RayExecutor:
                 assert run.where is not None
                 self._idle.append(_Idle(run.actor, run.need, run.node_id, run.where, time.monotonic()))
         if not keep:
-            self._kill(run)
+            self._kill(run.actor)
         if self.on_room is not None:
             self.on_room()
 
@@ -411,7 +406,7 @@ class RayExecutor:
             run.stop_asked_at = now
         if now - run.stop_asked_at < self.settings.ray_stop_grace_seconds:
             return False
-        self._kill(run)
+        self._kill(run.actor)
         status = JobStatus.CANCELLED if row[0] else JobStatus.PAUSED
         note = NewEvent("log", {"level": "warning", "message": f"the job did not stop within "
                                 f"{self.settings.ray_stop_grace_seconds:g} s of the request; its Ray actor was killed"})
@@ -422,7 +417,7 @@ class RayExecutor:
         return True
 
     def _hand_back(self, run: _Running, why: str) -> None:
-        self._kill(run)
+        self._kill(run.actor)
         for c in (run.claim, *run.claim.packed):
             note = NewEvent("log", {"level": "warning", "message": f"{why}; the job goes back to the queue"})
             try:
@@ -432,10 +427,7 @@ class RayExecutor:
             except Exception as exc:  # its lease will requeue it
                 log.warning("job %s: could not hand it back (%s)", c.job_id, public_reason(exc))
 
-    def _kill(self, run: _Running) -> None:
-        self._kill_actor(run.actor)
-
-    def _kill_actor(self, actor: Any) -> None:
+    def _kill(self, actor: Any) -> None:
         try:
             self.ray.kill(actor, no_restart=True)
         except Exception:  # already gone
@@ -456,6 +448,6 @@ class RayExecutor:
             if run.thread is not None:
                 run.thread.join(max(deadline - time.monotonic(), 0.1))
         for run in running:
-            self._kill(run)
+            self._kill(run.actor)
         self._end_idle(lambda idle: True)
         self.ray.shutdown()
