@@ -1,17 +1,23 @@
-"""API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50]``.
+"""API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50] [--pace S]``.
 
 One ``rltrain serve`` with 2 workers on a fresh SQLite file. Idle: one client, nothing training, GET
 /jobs/{id} and POST /jobs one after another. Loaded: both workers training a long PPO job, ``--sockets``
 WebSockets following those jobs, and ``--clients`` clients submitting ``--jobs`` jobs between them,
-each reading its job back after every submission. Prints p50 / p95 / p99 per request kind and phase,
-measured in this process (the clients share its one event loop, as light on the 2 cores as a client
-can be).
+each reading its job back 3 times after every submission. Prints p50 / p95 / p99 per request kind and
+phase, measured in this process (the clients share its one event loop and the machine's cores).
+
+By default the load is a closed loop: each client sends its next request as soon as the last is
+answered, so the API runs flat out and a request's latency is mostly its wait behind the other
+clients' (about clients / throughput). ``--pace S`` makes it an open loop instead: each client starts
+one round (a POST and its 3 GETs) every S seconds, at a random phase, whether or not the last round has
+finished; a POST's latency counts from when its round was due, so a slow API cannot hide its backlog.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import random
 import statistics
 import time
 
@@ -39,8 +45,10 @@ def percentiles(samples: list[float]) -> dict[str, float]:
 SERVER_SIDE: dict[int, list[float]] = {}  # id(samples) -> the server's own time of each (Server-Timing)
 
 
-async def timed(samples: list[float], request) -> httpx.Response:
-    started = time.perf_counter()
+async def timed(samples: list[float], request, due: float | None = None) -> httpx.Response:
+    """Await ``request``, adding its latency to ``samples``: from ``due`` (when an open loop meant to send
+    it) or else from now."""
+    started = time.perf_counter() if due is None else due
     response = await request
     samples.append(time.perf_counter() - started)
     response.raise_for_status()
@@ -63,7 +71,7 @@ async def idle(client: httpx.AsyncClient, n: int) -> dict[str, list[float]]:
 
 
 async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int,
-                 sockets: int) -> dict[str, list[float]]:
+                 sockets: int, pace: float) -> dict[str, list[float]]:
     long_ids = [(await client.post("/api/v1/jobs", json={**LONG_JOB, "seed": i})).json()["id"] for i in range(2)]
     deadline = time.monotonic() + 60
     while True:
@@ -91,13 +99,27 @@ async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int
     posts: list[float] = []
     per_client = jobs // clients
 
-    async def user() -> None:
-        for _ in range(per_client):
-            job_id = (await timed(posts, client.post("/api/v1/jobs", json=SMALL_JOB))).json()["id"]
-            for _ in range(3):
-                await timed(gets, client.get(f"/api/v1/jobs/{job_id}"))
+    async def round_(due: float | None = None) -> None:
+        job_id = (await timed(posts, client.post("/api/v1/jobs", json=SMALL_JOB), due)).json()["id"]
+        for _ in range(3):
+            await timed(gets, client.get(f"/api/v1/jobs/{job_id}"))
 
-    await asyncio.gather(*(user() for _ in range(clients)))
+    async def closed_loop_user() -> None:
+        for _ in range(per_client):
+            await round_()
+
+    async def open_loop_user(phase: float) -> None:
+        start = time.perf_counter() + phase
+        rounds = []
+        for i in range(per_client):
+            due = start + i * pace
+            await asyncio.sleep(max(0.0, due - time.perf_counter()))
+            rounds.append(asyncio.create_task(round_(due)))
+        await asyncio.gather(*rounds)
+
+    rng = random.Random(0)
+    await asyncio.gather(*(open_loop_user(rng.uniform(0, pace)) if pace else closed_loop_user()
+                           for _ in range(clients)))
     stop.set()
     await asyncio.gather(*followers)
     for job_id in long_ids:
@@ -112,7 +134,7 @@ async def measure(url: str, args: argparse.Namespace, pids: dict[str, list[int]]
         quiet = await idle(client, 200)
         before = {name: sum(_cpu_seconds(p) for p in group) for name, group in pids.items()}
         own, wall = time.process_time(), time.perf_counter()
-        busy = await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets)
+        busy = await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets, args.pace)
         wall = time.perf_counter() - wall
         used = {name: sum(_cpu_seconds(p) for p in group) - before[name] for name, group in pids.items()}
         used["clients (this process)"] = time.process_time() - own
@@ -125,13 +147,19 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=20)
     parser.add_argument("--jobs", type=int, default=200)
     parser.add_argument("--sockets", type=int, default=50)
+    parser.add_argument("--pace", type=float, default=0.0,
+                        help="seconds between one client's rounds (an open loop); 0: a closed loop (the default)")
     args = parser.parse_args()
     env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000"}
     with running_service(workers=2, extra_env=env) as service:
         pids = {"api": [service.api_pid], "workers": service.worker_pids}
         results = asyncio.run(measure(service.url, args, pids))
+    load = "as fast as answered (closed loop)"
+    if args.pace:
+        offered = args.clients * 4 / args.pace
+        load = f"each starting a round every {args.pace:g} s (open loop, {offered:.0f} requests/s offered)"
     print(f"API latency, ms, on {machine()}: 1 client idle; then {args.clients} clients submitting {args.jobs} jobs "
-          f"(each read back 3 times), {args.sockets} sockets following, 2 workers training")
+          f"(each read back 3 times) {load}, {args.sockets} sockets following, 2 workers training")
     print("| phase | request | n | p50 | p95 | p99 | mean | server p50 | server p99 |")
     print("|---|---|---|---|---|---|---|---|---|")
     for phase, kinds in results.items():

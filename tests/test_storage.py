@@ -313,3 +313,58 @@ def test_the_polling_write_lock_takes_the_same_lock_as_plain_begin_immediate(tmp
         waiter.execute("ROLLBACK")
         for c in (holder, waiter, other):
             c.close()
+
+
+def test_writers_in_one_process_take_turns_before_asking_sqlite_for_its_lock(tmp_path, monkeypatch):
+    """A second write in the same process waits asleep for the first instead of polling SQLite's lock
+    (every poll takes the GIL from the thread that holds it: under load that was POST /jobs' tail), and
+    when the first holds on past the lock timeout, the second fails as a transient fault, as it would
+    waiting on another process."""
+    import threading
+
+    from rltrain_service.db import engine
+    from rltrain_service.db.faults import transient_reason
+    from rltrain_service.db.migrate import upgrade_to_head
+
+    url = f"sqlite:///{tmp_path / 'turns.db'}"
+    upgrade_to_head(url)
+    db = Database(url, lock_timeout=0.5)
+    asked: list[str] = []
+    real_take = engine.take_write_lock
+    monkeypatch.setattr(engine, "take_write_lock",
+                        lambda raw, timeout: (asked.append(threading.current_thread().name), real_take(raw, timeout)))
+    holding, release = threading.Event(), threading.Event()
+
+    def first() -> None:
+        with db.write() as session:
+            session.execute(text("SELECT 1"))  # a session begins (and takes the lock) at its first statement
+            holding.set()
+            release.wait(5)
+
+    def second(outcome: list[object]) -> None:
+        try:
+            with db.write() as session:
+                session.execute(text("SELECT 1"))
+                outcome.append("wrote")
+        except Exception as exc:  # noqa: BLE001 - the test inspects it
+            outcome.append(exc)
+
+    holder = threading.Thread(target=first, name="first")
+    holder.start()
+    assert holding.wait(5)
+    outcome: list[object] = []
+    waiter = threading.Thread(target=second, args=(outcome,), name="second")
+    waiter.start()
+    waiter.join(5)
+    assert asked == ["first"]  # the second never asked SQLite while the first held the lock
+    assert len(outcome) == 1 and transient_reason(outcome[0]) == "the database is locked by another process"
+
+    outcome.clear()
+    waiter = threading.Thread(target=second, args=(outcome,), name="second")
+    waiter.start()
+    time.sleep(0.1)
+    release.set()
+    holder.join(5)
+    waiter.join(5)
+    assert outcome == ["wrote"] and asked == ["first", "second"]
+    db.dispose()

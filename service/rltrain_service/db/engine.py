@@ -4,6 +4,10 @@ On SQLite every connection runs with WAL, a busy timeout and foreign keys on, an
 transaction starts with ``BEGIN IMMEDIATE``: it takes the write lock up front, so two processes never
 deadlock upgrading a read lock and fail with "database is locked". Reads use a plain deferred BEGIN,
 which under WAL never blocks a writer.
+
+SQLite has one writer at a time, so within one process the write transactions queue on a lock of their
+own (``Database.write``) before they ask for SQLite's: a request waits its turn asleep instead of every
+waiting thread polling ``BEGIN IMMEDIATE`` and taking the GIL from the one that holds the lock.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import functools
 import os
 import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -28,6 +33,9 @@ _READ_OPTION = "rltrain_read_only"
 #: Seconds a SQLite write waits for another process's write lock before it fails as a transient fault
 #: (workers retry it, the API answers 503): the ``database_lock_timeout`` setting's default.
 DEFAULT_LOCK_TIMEOUT = 10.0
+#: Connections kept open per process on SQLite: one per thread that may run a request or a write at once
+#: (the API's thread pool has 40), so a busy API does not open and configure a new one per request.
+SQLITE_POOL_SIZE = 40
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
 APPENDED_EVENTS = "rltrain.appended_events"
 
@@ -47,9 +55,13 @@ class Database:
         self.is_sqlite = parsed.get_backend_name() == "sqlite"
         self.notifies = parsed.get_backend_name() == "postgresql"
         self.on_commit = on_commit if on_commit is not None else commit_signal_for(url)
+        self.lock_timeout = lock_timeout
+        # SQLite only: this process's writers take turns here (see the module's docstring).
+        self._writer_turn = threading.RLock() if self.is_sqlite else None
         if self.is_sqlite:
             prepare_sqlite_file(url)
-            self.engine: Engine = create_engine(url, connect_args={"timeout": lock_timeout})
+            self.engine: Engine = create_engine(url, connect_args={"timeout": lock_timeout},
+                                                pool_size=SQLITE_POOL_SIZE, max_overflow=SQLITE_POOL_SIZE)
             _configure_sqlite(self.engine, int(lock_timeout * 1000))
         else:
             self.engine = create_engine(url, pool_pre_ping=True)
@@ -60,7 +72,7 @@ class Database:
     @contextmanager
     def write(self) -> Iterator[Session]:
         """A session in a write transaction, committed on success and rolled back on error."""
-        with self._write.begin() as session:
+        with self._writers_take_turns(), self._write.begin() as session:
             yield session
             appended = session.info.get(APPENDED_EVENTS)
             if appended and self.notifies:  # delivered by PostgreSQL when (and only if) this commits
@@ -68,6 +80,20 @@ class Database:
                     session.execute(NOTIFY, {"line": encode_line(job_id, seq)})
         if appended and self.on_commit is not None:
             self.on_commit(appended)
+
+    @contextmanager
+    def _writers_take_turns(self) -> Iterator[None]:
+        turn = self._writer_turn
+        if turn is None:
+            yield
+            return
+        if not turn.acquire(timeout=self.lock_timeout):
+            # what BEGIN IMMEDIATE raises when another process holds the lock as long: a transient fault
+            raise OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked"))
+        try:
+            yield
+        finally:
+            turn.release()
 
     @contextmanager
     def read(self) -> Iterator[Session]:
