@@ -1,16 +1,16 @@
-"""The hand-written backward passes give autograd's gradients, for the MLPs and for the whole PPO loss."""
+"""The hand-written backward passes give autograd's gradients, for the MLPs and for the whole PPO loss
+(``ppo.minibatch_loss``, the agent's own autograd path and readable reference)."""
 
 from __future__ import annotations
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch
-from torch.distributions import Categorical, Normal
+from torch.distributions import Categorical
 
 from rltrain_service.agents import backprop
 from rltrain_service.agents.networks import mlp
-from rltrain_service.agents.ppo import PPO, PPOHyperparameters, update_stats
+from rltrain_service.agents.ppo import PPO, PPOHyperparameters, minibatch_loss, update_stats
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
@@ -35,34 +35,13 @@ def test_mlp_backward_matches_autograd(activation, hidden):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 
 
-def reference_ppo_loss(agent: PPO, obs, actions, old_log_probs, advantages, returns, old_values, clip):
-    """The PPO loss as ppo.py's docstring states it, written with autograd and torch.distributions."""
-    hp, model = agent.hp, agent.model
-    out = model.actor(obs)
-    if model.continuous:
-        dist = Normal(out, model.log_std.exp().expand_as(out))
-        new_log_prob, entropy = dist.log_prob(actions).sum(-1), dist.entropy().sum(-1).mean()
-    else:
-        dist = Categorical(logits=out)
-        new_log_prob, entropy = dist.log_prob(actions), dist.entropy().mean()
-    ratio = (new_log_prob - old_log_probs).exp()
-    if hp.normalize_advantage:
-        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
-    values = model.critic(obs).squeeze(-1)
-    if hp.clip_range_vf is not None:
-        values = old_values + torch.clamp(values - old_values, -hp.clip_range_vf, hp.clip_range_vf)
-    v_loss = ((values - returns) ** 2).mean()
-    return pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss, (pg_loss, v_loss, entropy)
-
-
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
 @pytest.mark.parametrize("options", [
     {},
     {"ent_coef": 0.05, "activation": "relu"},
     {"clip_range_vf": 0.1, "normalize_advantage": False, "hidden_sizes": [16, 16, 16]},
 ])
-def test_ppo_minibatch_gradients_match_autograd(env_id, options):
+def test_ppo_hand_written_gradients_equal_its_autograd_path(env_id, options):
     env = gym.make(env_id)
     agent = PPO(env.observation_space, env.action_space, PPOHyperparameters(**options), seed=0)
     model = agent.model
@@ -78,8 +57,7 @@ def test_ppo_minibatch_gradients_match_autograd(env_id, options):
     clip = 0.2
     batch = (obs, actions, old_log_probs, advantages, returns, old_values, clip)
 
-    loss, parts = reference_ppo_loss(agent, *batch)
-    loss.backward()
+    autograd_terms = agent._minibatch_gradients_autograd(*batch)  # minibatch_loss(...).backward()
     expected = [p.grad.clone() for p in agent.parameters]
     for p in agent.parameters:
         p.grad = None
@@ -88,8 +66,12 @@ def test_ppo_minibatch_gradients_match_autograd(env_id, options):
     for got, want in zip((p.grad for p in agent.parameters), expected, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
     stats = update_stats([terms], clip)
-    np.testing.assert_allclose([stats["pg_loss"], stats["v_loss"], stats["entropy"]],
-                               [float(v.detach()) for v in parts], rtol=1e-5, atol=1e-6)
+    reference = update_stats([autograd_terms], clip)
+    for name in ("pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac"):
+        assert stats[name] == pytest.approx(reference[name], rel=1e-5, abs=1e-6), name
+    loss, _ = minibatch_loss(agent.hp, model, *batch)
+    assert float(loss.detach()) == pytest.approx(reference["pg_loss"] - agent.hp.ent_coef * reference["entropy"]
+                                        + agent.hp.vf_coef * reference["v_loss"], rel=1e-5, abs=1e-6)
     with torch.no_grad():
         log_ratio = model.log_prob(model.distribution(obs), actions) - old_log_probs
     ratio = log_ratio.exp()

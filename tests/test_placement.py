@@ -7,9 +7,12 @@ from __future__ import annotations
 
 from datetime import timedelta
 
+import pytest
+import torch
 from sqlalchemy import update
 
 from rltrain_service.db.models import Executor, utcnow
+from rltrain_service.jobs import capacity
 from rltrain_service.jobs.capacity import (
     LIVE_SECONDS,
     Node,
@@ -55,9 +58,15 @@ def test_bad_resources_and_devices_are_422s_naming_the_field(api):
     for device in ("gpu", "cuda:x", "tpu"):
         assert _error(api.post("/api/v1/jobs", json=gridworld_spec(device=device)))[0][-1] == "device"
     cuda = api.post("/api/v1/jobs", json=gridworld_spec(device="cuda:0"))
-    assert cuda.status_code == 422 and _error(cuda) == (["device"], _error(cuda)[1])
-    assert "not available in this version" in _error(cuda)[1]
+    assert cuda.status_code == 422 and _error(cuda)[0] == ["device"]
+    assert "needs a GPU: set resources.num_gpus" in _error(cuda)[1]
+    on_a_gpu = api.post("/api/v1/jobs", json=gridworld_spec(device="cuda:0", resources={"num_gpus": 1}))
+    assert on_a_gpu.status_code == 201 and on_a_gpu.json()["device"] == "cuda:0"  # no executor yet: it may come
     assert api.post("/api/v1/jobs", json=gridworld_spec(device="cpu")).status_code == 201
+    packed = api.post("/api/v1/groups", json={"job": {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 1000,
+                                                      "resources": {"num_gpus": 1}}, "n_seeds": 2, "pack": 2})
+    assert packed.status_code == 422 and _error(packed) == (["pack"], _error(packed)[1])
+    assert "packed seeds train on the CPU" in _error(packed)[1]
 
 
 def test_the_api_refuses_what_no_live_executor_could_ever_run(api, db):
@@ -94,6 +103,24 @@ def test_never_reason_names_what_the_largest_node_lacks():
     assert field == "num_cpus" and "no node of the cluster" in message and "2 CPUs (it has 1)" in message
     assert never_reason(Need(1, 0, 32 * GIB), nodes, "x")[0] == "memory"
     assert never_reason(Need(1, 2, GIB), nodes, "x")[0] == "num_gpus"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine's torch has CUDA")
+def test_a_gpu_job_on_a_worker_whose_torch_has_no_cuda_fails_at_once_with_device_unavailable(settings, db,
+                                                                                               monkeypatch):
+    """The machine counts a GPU (faked here, at the edge: hardware detection) that torch cannot use, as a
+    CPU build of torch on a GPU machine would: the job is placed, and fails with the reason instead of
+    training on the CPU unasked."""
+    monkeypatch.setattr(capacity, "_cuda_devices", lambda: 1)
+    job = add_job(db, device="cuda", resources={"num_gpus": 1})
+    worker = Worker(settings, name="gpu-less-worker")
+    try:
+        assert worker.run_one()
+    finally:
+        worker.db.dispose()
+    failed = get_job(db, job.id)
+    assert (failed.status, failed.error_code) == ("failed", "device_unavailable")
+    assert failed.error_message.startswith("device 'cuda': this worker has no CUDA device")
 
 
 def test_a_local_worker_skips_what_its_machine_lacks_and_says_why(settings, db):

@@ -17,6 +17,7 @@ from typing import Any, ClassVar, Protocol
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from rltrain_service.agents.common import Hyperparameters as HyperparameterModel
 from rltrain_service.spec import JobSpec
@@ -111,6 +112,22 @@ class Agent(ABC):
         #: The torch generator this agent's sampling draws from; None: torch's global one. A packed seed
         #: (``agents/packed.py``) has its own, and its checkpoints hold that one's state.
         self.torch_generator: Any = None
+        #: Where the networks live and train (``to``); the CPU until the trainer moves the agent.
+        self.device = torch.device("cpu")
+        #: Take each loss's autograd path (the readable reference, and what runs on any torch device)
+        #: rather than a hand-written CPU backward pass, where the agent has one. ``to`` sets it: True off
+        #: the CPU. Tests set it on the CPU to hold the two paths equal.
+        self.autograd = False
+
+    def to(self, device: torch.device) -> Agent:
+        """Move the agent's networks (every ``torch.nn.Module`` attribute) to ``device``; later tensors
+        follow ``self.device``. Call it before training starts, while optimizers hold no state."""
+        self.device = torch.device(device)
+        self.autograd = self.device.type != "cpu"
+        for value in vars(self).values():
+            if isinstance(value, torch.nn.Module):
+                value.to(self.device)
+        return self
 
     @classmethod
     def unsupported_reason(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:

@@ -70,7 +70,8 @@ def clipped_adam_step(optimizer, params: list, max_grad_norm: float) -> None:
     Adam kernel costs more than the kernel: about 0.18 ms a step against 0.08 ms for the same kernel
     called here on the optimizer's own state (so checkpoints and ``state_dict`` do not change).
     ``tests/test_agents.py`` checks the two paths agree bit for bit. Anything else (no state yet, several
-    parameter groups, another optimizer or Adam option, a torch without the kernel) takes torch's path.
+    parameter groups, another optimizer or Adam option, a torch without the kernel, parameters off the
+    CPU) takes torch's path.
     """
     import torch
 
@@ -80,7 +81,8 @@ def clipped_adam_step(optimizer, params: list, max_grad_norm: float) -> None:
     if (kernel is None or type(optimizer) is not torch.optim.Adam or len(optimizer.param_groups) != 1
             or not group.get("fused") or group["amsgrad"] or group["maximize"] or group["weight_decay"]
             or group.get("decoupled_weight_decay") or not all(states)
-            or any(p.grad is None for p in params) or len(group["params"]) != len(params)):
+            or any(p.grad is None for p in params) or len(group["params"]) != len(params)
+            or params[0].device.type != "cpu"):
         torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
         optimizer.step()
         return

@@ -106,21 +106,25 @@ class DQN(Agent):
         self.optimizer = adam(self.q_net.parameters(), lr=self.hp.learning_rate)
         self.buffer: ReplayBuffer | None = None
 
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        """A numpy batch on the networks' device (on the CPU: the same memory, no copy)."""
+        return torch.from_numpy(array).to(self.device)
+
     def _encode(self, observations: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(encode_observations(self.observation_space, observations))
+        return self._tensor(encode_observations(self.observation_space, observations))
 
     def predict(self, observations: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return self.q_net(self._encode(observations)).argmax(dim=1).numpy()
+            return self.q_net(self._encode(observations)).argmax(dim=1).cpu().numpy()
 
     def _train_step(self, buffer: ReplayBuffer) -> tuple[float, float]:
         hp = self.hp
         batch = buffer.sample(hp.batch_size)
-        obs = torch.from_numpy(batch.observations)
-        next_obs = torch.from_numpy(batch.next_observations)
-        actions = torch.from_numpy(batch.actions)
-        rewards = torch.from_numpy(batch.rewards)
-        terminated = torch.from_numpy(batch.terminated)
+        obs = self._tensor(batch.observations)
+        next_obs = self._tensor(batch.next_observations)
+        actions = self._tensor(batch.actions)
+        rewards = self._tensor(batch.rewards)
+        terminated = self._tensor(batch.terminated)
         with torch.no_grad():
             next_q_target = self.target_net(next_obs)
             if hp.double_q:
@@ -167,7 +171,7 @@ class DQN(Agent):
                 action = int(rng.integers(self.n_actions))
             else:
                 with torch.no_grad():
-                    action = int(self.q_net(torch.from_numpy(obs)).argmax())
+                    action = int(self.q_net(self._tensor(obs)).argmax())
             raw_next, reward, terminated, truncated, _ = env.step(action)
             next_obs = encode_observations(self.observation_space, np.asarray(raw_next)[None])[0]
             buffer.add(obs, action, float(reward), next_obs, terminated)

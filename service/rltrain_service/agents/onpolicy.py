@@ -70,6 +70,9 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, episode_ends: np.ndarra
 class ActorCritic(nn.Module):
     """Separate actor and critic MLPs; a categorical head for Discrete actions, Gaussian for Box."""
 
+    low: torch.Tensor  # Box actions: the bounds (buffers)
+    high: torch.Tensor
+
     def __init__(self, observation_space: gym.Space, action_space: gym.Space, hidden: list[int],
                  activation: str = "tanh", log_std_init: float = 0.0):
         super().__init__()
@@ -87,11 +90,20 @@ class ActorCritic(nn.Module):
         if self.continuous:
             self.log_std = nn.Parameter(torch.full((out,), float(log_std_init)))
             box = cast(spaces.Box, action_space)
-            self.low = torch.as_tensor(box.low, dtype=torch.float32)
-            self.high = torch.as_tensor(box.high, dtype=torch.float32)
+            # buffers, so that ``to(device)`` moves them; not state: checkpoints hold the bounds in the spec
+            self.register_buffer("low", torch.as_tensor(box.low, dtype=torch.float32), persistent=False)
+            self.register_buffer("high", torch.as_tensor(box.high, dtype=torch.float32), persistent=False)
+
+    @property
+    def device(self) -> torch.device:
+        return self.actor_layers[0][0].device
+
+    def tensor(self, array: np.ndarray) -> torch.Tensor:
+        """A numpy batch as a tensor on the model's device (on the CPU: the same memory, no copy)."""
+        return torch.from_numpy(array).to(self.device)
 
     def encode(self, observations: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(encode_observations(self.observation_space, observations))
+        return self.tensor(encode_observations(self.observation_space, observations))
 
     def distribution(self, obs: torch.Tensor):
         out = self.actor(obs)
@@ -112,7 +124,7 @@ class ActorCritic(nn.Module):
             log_all = torch.log_softmax(out, dim=-1)
             # Inverse-CDF sampling: one uniform draw per row against the cumulative probabilities.
             cdf = log_all.exp().cumsum(1)
-            below = torch.rand(out.shape[0], 1) > cdf
+            below = torch.rand(out.shape[0], 1, device=out.device) > cdf
             actions = below.sum(1).clamp_(max=out.shape[1] - 1)
             log_probs = log_all.gather(1, actions.unsqueeze(1)).squeeze(1)
         return actions, log_probs, self.value_no_grad(obs)
@@ -134,15 +146,15 @@ class ActorCritic(nn.Module):
     def env_actions(self, actions: torch.Tensor) -> np.ndarray:
         """What the environment receives: Gaussian samples clipped to the action bounds."""
         if self.continuous:
-            return torch.clamp(actions, self.low, self.high).numpy()
-        return actions.numpy()
+            return torch.clamp(actions, self.low, self.high).cpu().numpy()
+        return actions.cpu().numpy()
 
     def greedy(self, observations: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             out, _ = backprop.forward(self.actor_layers, self.encode(observations), self.activation)
             if self.continuous:
-                return torch.clamp(out, self.low, self.high).numpy()
-            return out.argmax(dim=1).numpy()
+                return torch.clamp(out, self.low, self.high).cpu().numpy()
+            return out.argmax(dim=1).cpu().numpy()
 
     def policy_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         tensors, layers = export_mlp(self.actor, "actor")
@@ -154,7 +166,7 @@ class ActorCritic(nn.Module):
                            "start": int(self.observation_space.start)}
         spec: dict[str, Any] = {"layers": layers, "activation": self.activation, "observation": observation}
         if self.continuous:
-            tensors["log_std"] = self.log_std.detach().numpy().copy()
+            tensors["log_std"] = self.log_std.detach().cpu().numpy().copy()
             box = cast(spaces.Box, self.action_space)
             spec.update(type="mlp_gaussian", low=box.low.tolist(), high=box.high.tolist())
         else:
@@ -300,8 +312,9 @@ class VectorCollector:
         model, obs_dim = self.model, self.obs.shape[1]
         observations = np.zeros((n_steps, self.n, obs_dim), dtype=np.float32)
         action_shape = (n_steps, self.n, *(cast(spaces.Box, model.action_space).shape if model.continuous else ()))
-        actions = torch.zeros(action_shape, dtype=torch.float32 if model.continuous else torch.int64)
-        log_probs = torch.zeros((n_steps, self.n))
+        device = model.device
+        actions = torch.zeros(action_shape, dtype=torch.float32 if model.continuous else torch.int64, device=device)
+        log_probs = torch.zeros((n_steps, self.n), device=device)
         values = np.zeros((n_steps, self.n), dtype=np.float32)
         rewards = np.zeros((n_steps, self.n), dtype=np.float32)
         ends = np.zeros((n_steps, self.n), dtype=bool)
@@ -309,24 +322,24 @@ class VectorCollector:
         for t in range(n_steps):
             observations[t] = self.obs
             with torch.no_grad():
-                action, log_probs[t], value = model.sample(torch.from_numpy(self.obs))
-                values[t] = value.numpy()
+                action, log_probs[t], value = model.sample(model.tensor(self.obs))
+                values[t] = value.cpu().numpy()
             actions[t] = action
             r, terminated, truncated, ok = self._step(action)
             if truncated.any():
-                final_values = model.value_no_grad(torch.from_numpy(self.final_obs)).numpy()
+                final_values = model.value_no_grad(model.tensor(self.final_obs)).cpu().numpy()
                 r = bootstrap_truncated(r, truncated, terminated, final_values, gamma)
             rewards[t], ends[t], valid[t] = r, terminated | truncated, ok
-        last_values = model.value_no_grad(torch.from_numpy(self.obs)).numpy()
+        last_values = model.value_no_grad(model.tensor(self.obs)).cpu().numpy()
         # An autoreset step's "next state" is a new episode: cut the recursion there as well.
         advantages, returns = compute_gae(rewards, values, ends | (valid == 0), last_values, gamma, gae_lambda)
         flat = (n_steps * self.n,)
         return Rollout(
-            observations=torch.from_numpy(observations.reshape(*flat, obs_dim)),
+            observations=model.tensor(observations.reshape(*flat, obs_dim)),
             actions=actions.reshape(*flat, *actions.shape[2:]),
             log_probs=log_probs.reshape(flat),
-            advantages=torch.from_numpy(advantages.reshape(flat)),
-            returns=torch.from_numpy(returns.reshape(flat)),
-            values=torch.from_numpy(values.reshape(flat)),
-            valid=torch.from_numpy(valid.reshape(flat)),
+            advantages=model.tensor(advantages.reshape(flat)),
+            returns=model.tensor(returns.reshape(flat)),
+            values=model.tensor(values.reshape(flat)),
+            valid=model.tensor(valid.reshape(flat)),
         )

@@ -9,6 +9,11 @@ passes over shuffled minibatches minimise
 
 with advantage normalisation per minibatch, optional learning-rate and clip-range annealing, and an
 early stop of the epochs once the approximate KL passes ``target_kl``.
+
+``minibatch_loss`` is that loss written with autograd and ``torch.distributions``: the readable
+reference, and the path that trains on any torch device (``Agent.autograd``). On the CPU,
+``_minibatch_gradients`` sets the same gradients from a hand-written backward pass (``loss_gradients``,
+``backprop``) at a fraction of the cost; ``tests/test_backprop.py`` holds the two equal.
 """
 
 from __future__ import annotations
@@ -19,12 +24,13 @@ from typing import Any, NamedTuple, cast
 import torch
 from gymnasium import spaces
 from pydantic import Field
+from torch.distributions import Categorical, Normal
 
 from rltrain_service.agents import backprop
 from rltrain_service.agents.base import TrainingContext
 from rltrain_service.agents.common import Hyperparameters as HyperparameterModel
 from rltrain_service.agents.common import clipped_adam_step
-from rltrain_service.agents.onpolicy import ActorCriticAgent, ActorCriticHyperparameters, VectorCollector
+from rltrain_service.agents.onpolicy import ActorCritic, ActorCriticAgent, ActorCriticHyperparameters, VectorCollector
 from rltrain_service.envs.catalog import make_vec_env
 
 
@@ -99,21 +105,23 @@ class PPO(ActorCriticAgent):
     def _update(self, rollout, clip: float, generator: torch.Generator) -> dict[str, float]:
         hp, model = self.hp, self.model
         index = torch.nonzero(rollout.valid).squeeze(1)  # autoreset steps are not transitions
+        gradients = self._minibatch_gradients_autograd if self.autograd else self._minibatch_gradients
         n = index.numel()
         # Gathered once per minibatch, in one op: the four per-sample numbers, as contiguous rows.
         per_sample = torch.stack([rollout.log_probs, rollout.advantages, rollout.returns, rollout.values])
         one_hot = None
         if not model.continuous:
-            one_hot = torch.zeros(rollout.actions.shape[0], int(cast(spaces.Discrete, model.action_space).n))
+            one_hot = torch.zeros(rollout.actions.shape[0], int(cast(spaces.Discrete, model.action_space).n),
+                                  device=rollout.actions.device)
             one_hot.scatter_(1, rollout.actions.unsqueeze(1), 1.0)
         terms: list[MinibatchTerms] = []
         for _ in range(hp.n_epochs):
-            order = index[torch.randperm(n, generator=generator)]
+            order = index[torch.randperm(n, generator=generator).to(index.device)]
             epoch_terms = []
             for start in range(0, n, hp.batch_size):
                 mb = order[start : start + hp.batch_size]
                 old_log_probs, advantages, returns, old_values = per_sample.index_select(1, mb).unbind(0)
-                epoch_terms.append(self._minibatch_gradients(
+                epoch_terms.append(gradients(
                     rollout.observations[mb], rollout.actions[mb], old_log_probs, advantages, returns, old_values,
                     clip, None if one_hot is None else one_hot[mb]))
                 clipped_adam_step(self.optimizer, self.parameters, hp.max_grad_norm)
@@ -146,6 +154,46 @@ class PPO(ActorCriticAgent):
         backprop.backward(model.actor_layers, actor_inputs, grads.out, model.activation)
         backprop.backward(model.critic_layers, critic_inputs, grads.values.unsqueeze(1), model.activation)
         return grads.terms
+
+    def _minibatch_gradients_autograd(self, obs, actions, old_log_probs, advantages, returns, old_values,
+                                      clip: float, one_hot: torch.Tensor | None = None) -> MinibatchTerms:
+        """``_minibatch_gradients`` through autograd: ``minibatch_loss(...).backward()``."""
+        for p in self.parameters:
+            p.grad = None
+        loss, terms = minibatch_loss(self.hp, self.model, obs, actions, old_log_probs, advantages, returns,
+                                     old_values, clip)
+        loss.backward()
+        return terms
+
+
+def minibatch_loss(hp: PPOHyperparameters, model: ActorCritic, obs: torch.Tensor, actions: torch.Tensor,
+                   old_log_probs: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor,
+                   old_values: torch.Tensor, clip: float) -> tuple[torch.Tensor, MinibatchTerms]:
+    """The PPO loss of one minibatch, as this module's docstring states it, with autograd; and the
+    per-sample terms of the update's statistics (detached)."""
+    out = model.actor(obs)
+    if model.continuous:
+        dist: Normal | Categorical = Normal(out, model.log_std.exp().expand_as(out))
+        new_log_prob, entropy = dist.log_prob(actions).sum(-1), dist.entropy().sum(-1)
+    else:
+        dist = Categorical(logits=out)
+        new_log_prob, entropy = dist.log_prob(actions), dist.entropy()
+    log_ratio = new_log_prob - old_log_probs
+    ratio = log_ratio.exp()
+    if hp.normalize_advantage and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    unclipped = -advantages * ratio
+    clipped = -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)
+    pg_loss = torch.max(unclipped, clipped).mean()
+    values = model.critic(obs).squeeze(-1)
+    if hp.clip_range_vf is not None:
+        values = old_values + torch.clamp(values - old_values, -hp.clip_range_vf, hp.clip_range_vf)
+    value_error = values - returns
+    v_loss = (value_error**2).mean()
+    loss = pg_loss - hp.ent_coef * entropy.mean() + hp.vf_coef * v_loss
+    terms = MinibatchTerms(unclipped.detach(), clipped.detach(), value_error.detach(), ratio.detach(),
+                           log_ratio.detach(), entropy.detach())
+    return loss, terms
 
 
 class LossGradients(NamedTuple):

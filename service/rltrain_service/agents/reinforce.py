@@ -61,7 +61,7 @@ class Reinforce(ActorCriticAgent):
         steps: list[tuple[np.ndarray, torch.Tensor, np.ndarray, np.ndarray]] = []
         while running.any() and len(steps) < self.hp.max_episode_steps and not ctx.stop_requested:
             with torch.no_grad():
-                action, _, _ = model.sample(torch.from_numpy(obs))
+                action, _, _ = model.sample(model.tensor(obs))
             raw, env_rewards, terminated, truncated, _ = envs.step(model.env_actions(action))
             next_obs = encode_observations(self.observation_space, raw)
             env_rewards = np.asarray(env_rewards, dtype=np.float32) * running
@@ -71,7 +71,7 @@ class Reinforce(ActorCriticAgent):
             cut = truncated & ~terminated & running
             if self.hp.baseline and cut.any():
                 with torch.no_grad():
-                    rewards = rewards + gamma * model.value(torch.from_numpy(next_obs)).numpy() * cut
+                    rewards = rewards + gamma * model.value(model.tensor(next_obs)).cpu().numpy() * cut
             steps.append((obs, action, rewards, running.astype(np.float32)))
             ended = (terminated | truncated) & running
             n_running = int(running.sum())
@@ -105,9 +105,9 @@ class Reinforce(ActorCriticAgent):
                 g = rewards[t] + hp.gamma * g * mask[t]
                 returns[t] = g
             flat = mask.reshape(-1) > 0
-            obs_t = torch.from_numpy(observations.reshape(-1, observations.shape[-1])[flat])
-            act_t = actions.reshape(-1, *actions.shape[2:])[torch.from_numpy(flat)]
-            ret_t = torch.from_numpy(returns.reshape(-1)[flat])
+            obs_t = model.tensor(observations.reshape(-1, observations.shape[-1])[flat])
+            act_t = actions.reshape(-1, *actions.shape[2:])[model.tensor(flat)]
+            ret_t = model.tensor(returns.reshape(-1)[flat])
             dist = model.distribution(obs_t)
             log_prob = model.log_prob(dist, act_t)
             values = model.value(obs_t)

@@ -14,6 +14,7 @@ import torch
 from rltrain_service import __version__
 from rltrain_service.agents.base import Agent, TrainingContext, TrainingHooks, TrainingResult
 from rltrain_service.agents.common import evaluate_policy
+from rltrain_service.agents.device import resolve_device
 from rltrain_service.agents.registry import get_agent_class
 from rltrain_service.envs.catalog import get_env_entry, make_vec_env
 from rltrain_service.jobs.manifest import job_manifest
@@ -33,13 +34,9 @@ def library_versions() -> dict[str, str]:
     }
 
 
-#: Where jobs train: CPU only until GPU placement comes (a job's manifest records it).
-DEVICE = "cpu"
-
-
-def runtime() -> dict[str, Any]:
+def runtime(device: torch.device | str = "cpu") -> dict[str, Any]:
     """What this process trains with: the part of a job's manifest that its spec does not hold."""
-    return {"versions": library_versions(), "device": DEVICE}
+    return {"versions": library_versions(), "device": str(device)}
 
 
 def seed_everything(seed: int) -> None:
@@ -48,20 +45,27 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed % 2**32)
 
 
-def build_agent(config: JobSpec) -> Agent:
-    """The agent a spec describes, freshly initialised from its seed."""
+def job_device(config: JobSpec) -> torch.device:
+    """Where this worker trains the job (``agents/device.py``); DeviceUnavailable if it cannot."""
+    return resolve_device(config.device, config.resources.num_gpus)
+
+
+def build_agent(config: JobSpec, device: torch.device | None = None) -> Agent:
+    """The agent a spec describes, freshly initialised from its seed, on ``device`` (the job's own
+    ``job_device`` when not given)."""
     cls = get_agent_class(config.agent)
     entry = get_env_entry(config.env)
     env = entry.make(config.env_kwargs)
     try:
         hp = cls.Hyperparameters.model_validate(config.hyperparameters)
-        return cls(env.observation_space, env.action_space, hp, config.seed)
+        agent = cls(env.observation_space, env.action_space, hp, config.seed)
     finally:
         env.close()
+    return agent.to(device if device is not None else job_device(config))
 
 
-def checkpoint_metadata(config: JobSpec, policy_spec: dict[str, Any],
-                        timestep: int, episode: int, kind: str, eval_return: float | None) -> dict[str, Any]:
+def checkpoint_metadata(config: JobSpec, policy_spec: dict[str, Any], timestep: int, episode: int, kind: str,
+                        eval_return: float | None, device: torch.device | str = "cpu") -> dict[str, Any]:
     return {
         "agent": config.agent,
         "env": config.env,
@@ -74,7 +78,7 @@ def checkpoint_metadata(config: JobSpec, policy_spec: dict[str, Any],
         "eval_return": eval_return,
         "policy": policy_spec,
         "versions": library_versions(),
-        "manifest": job_manifest(config.model_dump(mode="json"), runtime()),
+        "manifest": job_manifest(config.model_dump(mode="json"), runtime(device)),
     }
 
 
@@ -108,7 +112,8 @@ class TrainingRun:
         tensors, spec = agent.policy_tensors()
         state_tensors, state = agent.training_state()
         tensors.update(state_tensors)
-        metadata = checkpoint_metadata(self.config, spec, ctx.timesteps, ctx.episodes, kind, eval_return)
+        metadata = checkpoint_metadata(self.config, spec, ctx.timesteps, ctx.episodes, kind, eval_return,
+                                       agent.device)
         metadata.update(state=state, context=ctx.state())
         self.hooks.checkpoint(kind, ctx.timesteps, ctx.episodes, eval_return, tensors, metadata)
 
@@ -163,6 +168,8 @@ def run_packed_training(configs: list[JobSpec], hooks: list[TrainingHooks],
         runs.append(run)
         if not isinstance(run.agent, PPO):
             raise ValueError(unpackable_reason(config.agent))
+        if run.agent.device.type != "cpu":
+            raise ValueError(f"packed seeds train on the CPU, not on {run.agent.device}")
         take_global_generator(run.agent)
         return run.agent, run.ctx, Evaluation(run.eval_envs, config.seed + EVAL_SEED_OFFSET)
 

@@ -33,6 +33,8 @@ def resolve_group(request: GroupCreate, settings: Settings) -> list[JobSpec]:
     if request.pack > 1:
         if (reason := unpackable_reason(first.agent)) is not None:
             raise ValidationFailed.at(["pack"], reason)
+        if first.device.startswith("cuda") or first.resources.num_gpus:
+            raise ValidationFailed.at(["pack"], "packed seeds train on the CPU: ask for no GPU, or set pack to 1")
         packed = min(request.pack, len(seeds)) * estimate_job(first).memory_bytes
         if packed > settings.max_job_memory_bytes:
             raise ValidationFailed.at(["pack"], f"{request.pack} packed seeds would need about {gib(packed)} in "

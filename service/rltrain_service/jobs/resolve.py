@@ -157,9 +157,9 @@ def resolve_job(spec: JobCreate, settings: Settings) -> JobSpec:
             raise ValidationFailed.at(loc, "at most 200 printable characters")
 
     _check_memory_request(spec, estimate)
-    if spec.device.startswith("cuda"):
-        raise ValidationFailed.at(["device"], f"'{spec.device}': training on CUDA is not available in this version "
-                                              "(every agent trains on the CPU); use auto or cpu")
+    if spec.device.startswith("cuda") and not spec.resources.num_gpus:
+        raise ValidationFailed.at(["device"], f"'{spec.device}' needs a GPU: set resources.num_gpus (1, or a fraction "
+                                              "to share one), so that the job is placed where there is one")
 
     seed = spec.seed if spec.seed is not None else secrets.randbelow(2**31)
     return JobSpec.model_validate({**dict(spec), "env_kwargs": env_kwargs, "seed": seed,

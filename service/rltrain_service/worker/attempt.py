@@ -20,7 +20,8 @@ from typing import Any, TypeVar
 from sqlalchemy.exc import SQLAlchemyError
 
 from rltrain_service.agents.base import WORKER_BASELINE_BYTES, TrainingResult
-from rltrain_service.agents.trainer import run_packed_training, run_training, runtime
+from rltrain_service.agents.device import DeviceUnavailable
+from rltrain_service.agents.trainer import job_device, run_packed_training, run_training, runtime
 from rltrain_service.db.engine import Database
 from rltrain_service.db.faults import is_transient, public_reason, retry_transient
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
@@ -34,6 +35,7 @@ from rltrain_service.jobs.queue import (
     load_claimed_job,
     new_write_id,
     record_resume,
+    record_runtime,
 )
 from rltrain_service.jobs.resolve import estimate_job
 from rltrain_service.jobs.status import JobStatus, StopReason
@@ -198,6 +200,10 @@ def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Cl
     started = _start(db, store, settings, claim, shutdown)
     limit: int | None = None
     try:
+        device = job_device(started.spec)
+        if device.type != "cpu":  # the claim recorded this process's default, the CPU
+            _retrying(settings, f"job {claim.job_id}: recording its device",
+                      lambda: record_runtime(db, claim, {"device": str(device)}))
         with memory_limit(_memory_extra(settings, [started.spec]) if limit_memory else None) as limit:
             result = run_training(started.spec, started.hooks, started.resume)
     except LeaseLost:
@@ -294,6 +300,8 @@ def _failed(db: Database, store: CheckpointStore, settings: Settings, started: _
     # with a message that holds no SQL, parameters or paths of the service.
     code = "storage_error" if isinstance(exc, SQLAlchemyError) else "training_error"
     message = public_reason(exc)
+    if isinstance(exc, DeviceUnavailable):
+        code, message = "device_unavailable", str(exc)
     if is_out_of_memory(exc):
         code = "memory_limit"
         within = f" of {limit / 2**30:.2f} GiB mapped" if limit is not None else ""
