@@ -1,5 +1,6 @@
-"""The dashboard in a real browser (Debian's chromium, driven by Playwright) against a real ``rltrain
-serve`` with real workers: every assertion is read off the page."""
+"""The dashboard in real browsers (Debian's chromium, and Debian's firefox-esr over WebDriver BiDi, both
+driven by Playwright) against a real ``rltrain serve`` with real workers: every assertion is read off
+the page, and every test runs in both browsers."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ from tests.factories import wait_until
 from tests.serving import OPERATOR_KEY, module_server, start_server
 
 CHROMIUM = "/usr/bin/chromium"
+FIREFOX = "/usr/bin/firefox-esr"
+PLAYWRIGHTS_SCREENSHOT_STYLE = "blocked an inline style (style-src-elem)"
 AUTH = {"Authorization": f"Bearer {OPERATOR_KEY}"}
 FAST = {"RLTRAIN_METRICS_FLUSH_INTERVAL": "0.1", "RLTRAIN_WARM_UP": "false"}
 
@@ -33,12 +36,18 @@ def http(server):
         yield client
 
 
-@pytest.fixture(scope="module")
-def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: the README's test command installs Debian's chromium")
+@pytest.fixture(scope="module", params=["chromium", "firefox"])
+def browser(request):
+    executable = CHROMIUM if request.param == "chromium" else FIREFOX
+    if not Path(executable).exists():
+        pytest.fail(f"{executable} is missing: the README's test command installs Debian's chromium and firefox-esr")
     with playwright_api.sync_playwright() as p:
-        launched = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        if request.param == "chromium":
+            launched = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        else:
+            # Playwright's own Firefox build cannot be downloaded here; the "moz-firefox" channel drives a
+            # stock Firefox over WebDriver BiDi (constraints.txt keeps Playwright to what Firefox 153 speaks).
+            launched = p.firefox.launch(executable_path=FIREFOX, channel="moz-firefox")
         yield launched
         launched.close()
 
@@ -58,6 +67,7 @@ def page(browser, server):
     tab.on("console", lambda message: problems.append(f"console: {message.text}") if message.type == "error" else None)
     tab.on("pageerror", lambda error: problems.append(f"page error: {error}"))
     tab.expected = []  # console messages a test provokes on purpose (a refused wrong key)
+    tab.problems = problems
     yield tab
     context.close()
     unexpected = [p for p in problems if not any(e in p for e in tab.expected)]
@@ -73,9 +83,15 @@ def signed_in(page):
 
 
 def screenshot(page, shots: Path, name: str) -> None:
-    """Save the page's screenshot and check it is not blank: many colours, not one."""
+    """Save the page's screenshot (named for its browser and page) and check it is not blank: many colours,
+    not one."""
+    problems = getattr(page, "problems", [])
+    before = len(problems)
     data = page.screenshot(full_page=True)
-    (shots / f"{name}.png").write_bytes(data)
+    # In Firefox, Playwright's screenshot adds a <style> of its own, which the page's policy refuses (as it
+    # should): that report is Playwright's, not the page's.
+    problems[before:] = [p for p in problems[before:] if PLAYWRIGHTS_SCREENSHOT_STYLE not in p]
+    (shots / f"{page.context.browser.browser_type.name}-{name}.png").write_bytes(data)
     image = Image.open(io.BytesIO(data)).convert("RGB")
     colours = image.getcolors(maxcolors=1 << 20) or []
     assert len(colours) > 20, f"{name}: the screenshot looks blank ({len(colours)} colours)"
@@ -180,10 +196,12 @@ def test_the_submit_form_shows_a_422_beside_its_field_then_creates_the_job(page,
     assert "greater than 0" in slot.inner_text()
     screenshot(page, shots, "submit")
     page.fill("#hp-learning_rate", "0.002")
+    page.fill("#submit-total_timesteps", "")  # Playwright's fill appends to a number input's value in Firefox
     page.fill("#submit-total_timesteps", "3000")
     page.click("#submit-button")
-    page.wait_for_url("**/#/jobs/job_*")
-    job_id = page.url.rsplit("/", 1)[1]
+    # read from the page: a hash change is no load, and Playwright's page.url misses it in Firefox
+    wait_until(lambda: page.evaluate("location.hash").startswith("#/jobs/job_"), 30, "the new job's page")
+    job_id = page.evaluate("location.hash").rsplit("/", 1)[1]
     job = http.get(f"/jobs/{job_id}").json()
     assert job["hyperparameters"]["learning_rate"] == 0.002 and job["total_timesteps"] == 3000
 
@@ -222,10 +240,9 @@ def test_a_200k_point_job_loads_within_the_regression_bound(page, http, server):
     page.wait_for_selector("#chart-return[data-downsampled='true'][data-points='2000']")
     elapsed = time.perf_counter() - started
     print(f"the job page drew 200k points in {elapsed:.2f} s")
-    # Issue 12 asks for under 1 s here. It was (ninth session); on the 2026-12-18 machine, whose full
-    # suite ran twice as long, it took 1.9 s, nearly all of it SQLite's NTILE and GROUP BY in
-    # GET /series (1.4-1.8 s for 200k points, jobs/series.py). The target stays open in issue 12; this
-    # bound catches a regression without failing CI on a slow day.
+    # Issue 12 asks for under 1 s here. Measured: ninth session under 1 s; tenth 1.9 s (a slow day: SQLite's
+    # NTILE and GROUP BY in GET /series took 1.4-1.8 s of it); eleventh 0.86 s in Chromium, 1.01 s in
+    # Firefox (GET /series 0.3-0.4 s). This bound catches a regression without failing CI on a slow day.
     assert elapsed < REGRESSION_BOUND_SECONDS, f"the job page took {elapsed:.2f} s to draw 200k points"
 
 
@@ -286,11 +303,19 @@ def test_smoothing_is_tensorboards_debiased_moving_average(page, server):
 
 
 def test_a_phone_in_the_dark_gets_the_dark_theme_and_a_usable_page(browser, server, shots):
-    context = browser.new_context(base_url=server.url, viewport={"width": 390, "height": 844}, color_scheme="dark",
-                                  is_mobile=True)
+    if browser.browser_type.name == "firefox":
+        # Playwright cannot emulate the colour scheme in Firefox 153 over BiDi; Firefox's own preference
+        # makes the page see a dark system theme instead.
+        browser = browser.browser_type.launch(executable_path=FIREFOX, channel="moz-firefox", firefox_user_prefs={
+            "layout.css.prefers-color-scheme.content-override": 0})
+        context = browser.new_context(base_url=server.url, viewport={"width": 390, "height": 844})
+    else:
+        context = browser.new_context(base_url=server.url, viewport={"width": 390, "height": 844},
+                                      color_scheme="dark", is_mobile=True)
     tab = context.new_page()
     problems: list[str] = []
     tab.on("pageerror", lambda error: problems.append(str(error)))
+    tab.problems = problems
     tab.goto("/")
     tab.fill("#api-key", OPERATOR_KEY)
     tab.keyboard.press("Enter")  # the form works from the keyboard
@@ -299,6 +324,8 @@ def test_a_phone_in_the_dark_gets_the_dark_theme_and_a_usable_page(browser, serv
     assert tab.evaluate("document.documentElement.scrollWidth") <= 390 + 1  # the table scrolls inside its box
     screenshot(tab, shots, "jobs-phone-dark")
     context.close()
+    if browser.browser_type.name == "firefox":
+        browser.close()  # the one launched here
     assert not problems, problems
 
 

@@ -17,6 +17,7 @@ from rltrain_service.agents.packed import (
     PackedActorCritic,
     collect_packed,
     evaluate_packed,
+    merged_cartpole,
     take_global_generator,
     update_packed,
 )
@@ -160,15 +161,33 @@ def test_packed_adam_equals_torch_adam_and_skips_inactive_seeds():
         torch.testing.assert_close(state[0]["exp_avg"], theirs[0]["exp_avg"], rtol=1e-6, atol=1e-8)
 
 
-@pytest.mark.parametrize("env", ["CartPole-v1", "Pendulum-v1"])
-def test_packed_evaluation_equals_each_seed_evaluated_alone(env):
-    specs = [spec(seed, env, eval=EvalConfig(every_timesteps=1000, episodes=4)) for seed in (0, 1, 2)]
+@pytest.mark.parametrize("env, env_kwargs, merged", [
+    ("CartPole-v1", {}, True),  # the seeds' envs step as one CartPoleVectorEnv (packed.merged_cartpole)
+    ("CartPole-v1", {"max_episode_steps": 12}, True),  # episodes cut by the time limit too
+    ("Pendulum-v1", {}, False),  # each seed's own envs, one by one
+])
+def test_packed_evaluation_equals_each_seed_evaluated_alone(env, env_kwargs, merged):
+    specs = [spec(seed, env, env_kwargs=env_kwargs, eval=EvalConfig(every_timesteps=1000, episodes=4))
+             for seed in (0, 1, 2)]
     runs = solo_runs(specs)
     expected = [run._evaluate() for run in runs]
     model = PackedActorCritic([run.agent for run in runs])
     evaluations = [Evaluation(run.eval_envs, run.config.seed + EVAL_SEED_OFFSET) for run in runs]
+    assert (merged_cartpole([e.envs for e in evaluations]) is not None) == merged
     assert evaluate_packed(model, [0, 1, 2], evaluations) == expected
     assert evaluate_packed(model, [2, 0], [evaluations[2], evaluations[0]]) == [expected[2], expected[0]]
+    if merged and not env_kwargs:
+        assert len({length for _, _, length in expected}) > 1  # the seeds' episodes end at different steps
+    if env_kwargs:
+        assert all(length == 12 for _, _, length in expected)  # every episode met the time limit
+
+
+def test_envs_that_step_differently_are_not_merged():
+    short, default = make_vec_env("CartPole-v1", {"max_episode_steps": 12}, 3), make_vec_env("CartPole-v1", {}, 3)
+    for envs in (short, default):
+        envs.reset(seed=0)
+    assert merged_cartpole([short, default]) is None
+    assert merged_cartpole([default]) is None  # one seed: nothing to merge
 
 
 def test_packed_seeds_learn_cartpole_and_end_on_their_own():

@@ -381,31 +381,82 @@ class Evaluation:
 def evaluate_packed(model: PackedActorCritic, rows: list[int], evaluations: list[Evaluation],
                     ) -> list[tuple[float, float, float]]:
     """``common.evaluate_policy`` of the greedy policy of each seed in ``rows`` (positions in the pack),
-    all at once: one packed forward pass per step, each seed's own envs stepped with its actions (and
-    no longer once its episodes have all ended). The same numbers as evaluating each alone."""
+    all at once: one packed forward pass per step, and the seeds' envs stepped together where they can be
+    (``merged_cartpole``), else each seed's own envs with its actions (and no longer once its episodes
+    have all ended). The same numbers as evaluating each alone."""
     index = torch.tensor(rows, dtype=torch.int64)
     layers = [(w.index_select(0, index), b.index_select(0, index)) for w, b in model.actor_layers]
     space = model.observation_space
     obs = [e.envs.reset(seed=e.seed)[0] for e in evaluations]
     n = evaluations[0].envs.num_envs
+    merged = merged_cartpole([e.envs for e in evaluations])
     returns = np.zeros((len(rows), n))
     lengths = np.zeros((len(rows), n), dtype=np.int64)
     running = np.ones((len(rows), n), dtype=bool)
-    while running.any():
-        x = torch.from_numpy(np.stack([encode_observations(space, o) for o in obs]))
-        out, _ = backprop.forward_packed(layers, x, model.activation)
-        for k, evaluation in enumerate(evaluations):
-            if not running[k].any():
+    try:
+        while running.any():
+            x = torch.from_numpy(np.stack([encode_observations(space, o) for o in obs]))
+            out, _ = backprop.forward_packed(layers, x, model.activation)
+            if merged is not None:
+                actions = out.argmax(dim=2).reshape(-1).numpy()
+                all_obs, rewards, terminated, truncated, _ = merged.step(actions)
+                obs = list(all_obs.reshape(len(rows), n, -1))
+                ended = (np.asarray(terminated) | np.asarray(truncated)).reshape(len(rows), n)
+                returns += np.asarray(rewards, dtype=np.float64).reshape(len(rows), n) * running
+                lengths += running
+                running &= ~ended
                 continue
-            agent_model = model.agents[rows[k]].model
-            actions = (torch.clamp(out[k], agent_model.low, agent_model.high) if model.continuous
-                       else out[k].argmax(dim=1)).numpy()
-            obs[k], rewards, terminated, truncated, _ = evaluation.envs.step(actions)
-            returns[k] += np.asarray(rewards, dtype=np.float64) * running[k]
-            lengths[k] += running[k]
-            running[k] &= ~(np.asarray(terminated) | np.asarray(truncated))
+            for k, evaluation in enumerate(evaluations):
+                if not running[k].any():
+                    continue
+                agent_model = model.agents[rows[k]].model
+                step_actions = (torch.clamp(out[k], agent_model.low, agent_model.high) if model.continuous
+                                else out[k].argmax(dim=1)).numpy()
+                obs[k], rewards, terminated, truncated, _ = evaluation.envs.step(step_actions)
+                returns[k] += np.asarray(rewards, dtype=np.float64) * running[k]
+                lengths[k] += running[k]
+                running[k] &= ~(np.asarray(terminated) | np.asarray(truncated))
+    finally:
+        if merged is not None:
+            merged.close()
     return [(float(r.mean()), float(r.std()), float(length.mean())) for r, length in zip(returns, lengths,
                                                                                         strict=True)]
+
+
+#: What makes two of Gymnasium's CartPole vector envs step alike (its physics, limits and reward).
+_CARTPOLE_SETTINGS = ("gravity", "masscart", "masspole", "length", "force_mag", "tau", "kinematics_integrator",
+                      "x_threshold", "theta_threshold_radians", "max_episode_steps", "_sutton_barto_reward")
+
+
+def merged_cartpole(vector_envs: list[gym.vector.VectorEnv]) -> gym.vector.VectorEnv | None:
+    """The seeds' evaluation envs, just reset, as one Gymnasium ``CartPoleVectorEnv`` holding all their
+    states: one step of its elementwise physics moves every seed's envs, where stepping each seed's own
+    costs its Python and numpy overhead once per seed (most of a packed evaluation's time,
+    docs/benchmarks.md). Each env starts where its own seed's reset put it, so each episode is the one it
+    would be alone; an evaluation counts each env's first episode only, so the merged env's autoresets
+    (from its own random stream) never count. None unless every one is an unwrapped ``CartPoleVectorEnv``
+    with the same settings; the seeds' envs then step one by one. ``tests/test_packed.py`` holds packed
+    evaluations equal to solo ones bit for bit."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    if len(vector_envs) < 2 or any(type(e) is not CartPoleVectorEnv for e in vector_envs):
+        return None
+    first = cast(CartPoleVectorEnv, vector_envs[0])
+
+    def settings(env: Any) -> tuple[Any, ...]:
+        return tuple(getattr(env, name, None) for name in _CARTPOLE_SETTINGS)
+
+    if any(settings(e) != settings(first) for e in vector_envs):
+        return None
+    merged = CartPoleVectorEnv(num_envs=sum(e.num_envs for e in vector_envs),
+                               max_episode_steps=first.max_episode_steps,
+                               sutton_barto_reward=first._sutton_barto_reward)
+    if settings(merged) != settings(first):
+        merged.close()
+        return None
+    merged.reset()
+    merged.state = np.concatenate([cast(CartPoleVectorEnv, e).state for e in vector_envs], axis=1)  # type: ignore[assignment]
+    return merged
 
 
 #: What ``refill`` hands ``learn_packed``: more seeds, set up, to train with the others.
