@@ -246,6 +246,36 @@ def test_a_200k_point_job_loads_within_the_regression_bound(page, http, server):
     assert elapsed < REGRESSION_BOUND_SECONDS, f"the job page took {elapsed:.2f} s to draw 200k points"
 
 
+def test_a_job_with_many_log_lines_lists_the_newest_and_says_how_many_it_left_out(page, http, server):
+    signed_in(page)
+    job_id = submit(http, agent="q_learning", env="GridWorld-v0", total_episodes=5, seed=0)
+    wait_for_status(http, job_id, "succeeded")
+    db = Database(server.database_url)
+    try:
+        with db.write() as session:
+            append_events(session, job_id, [NewEvent("log", {"level": "info", "message": f"line {i}"})
+                                            for i in range(6_000)])
+    finally:
+        db.dispose()
+    page.goto(f"/#/jobs/{job_id}")
+    page.wait_for_selector("#job-log-skipped")
+    stored = sum(1 for e in _all_events(http, job_id, "log"))
+    assert stored >= 6_000
+    assert page.inner_text("#job-log-skipped").startswith(f"{stored - 5_000} older log lines are not shown")
+    assert page.locator("#job-log li").count() == 5_000
+    assert page.locator("#job-log li").last.inner_text() == "info: line 5999"
+    # the status history is whole
+    assert "succeeded" in page.inner_text("body")
+
+
+def _all_events(http, job_id: str, type_: str):
+    after = 0
+    while after is not None:
+        reply = http.get(f"/jobs/{job_id}/events", params={"after": after, "limit": 5000, "type": type_}).json()
+        yield from reply["data"]
+        after = reply["next_after"]
+
+
 def test_compare_overlays_jobs_and_a_group_and_a_sweep_have_their_pages(page, http, shots):
     signed_in(page)
     group = http.post("/groups", json={"job": {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 150,
@@ -260,6 +290,16 @@ def test_compare_overlays_jobs_and_a_group_and_a_sweep_have_their_pages(page, ht
     page.click("#compare")
     page.wait_for_selector("#chart-compare[data-lines='2']")
     screenshot(page, shots, "compare")
+    # The metric is picked from what the jobs report of the chosen kind, not typed in.
+    page.wait_for_selector("#compare-metric[data-loaded='episode']")
+    assert {"return", "length"} <= set(page.locator("#compare-metric option").all_inner_texts())
+    page.select_option("#compare-kind", "eval")
+    page.wait_for_selector("#compare-metric[data-loaded='eval']")
+    assert "eval_return_mean" in page.locator("#compare-metric option").all_inner_texts()
+    page.select_option("#compare-metric", "eval_return_mean")
+    page.click("#compare-kind ~ button[type=submit]")
+    wait_until(lambda: "eval_return_mean (eval)" in page.inner_text("h1"), 10, "the eval comparison")
+    page.wait_for_selector("#chart-compare[data-lines='2']")
     # The group: IQM, its band's two edges and the mean, and each seed thin behind.
     page.goto(f"/#/groups/{group['id']}")
     page.wait_for_selector("#chart-group[data-lines='7']")

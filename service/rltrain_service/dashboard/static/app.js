@@ -187,6 +187,8 @@ function jobRow(job, checked) {
 
 const TRAIN_METRICS = ["pg_loss", "v_loss", "loss", "entropy", "approx_kl", "epsilon", "learning_rate",
                        "steps_per_second"];
+// The log lines a job's page lists at most (the newest); the API keeps every one.
+const LOG_LINES = 5000;
 
 async function jobPage(jobId) {
   let job;
@@ -284,10 +286,32 @@ async function jobPage(jobId) {
   let lastSeq = readUpTo.size ? Math.min(...readUpTo.values()) : 0;
   const seen = new Set(); // status and log events already listed
 
-  // The stored status changes and log lines (the charts have their points already), oldest first.
-  const stored = await Promise.all(["status", "log"].map((type) =>
-    api.get(`/jobs/${jobId}/events`, { after: 0, limit: 5000, type }).catch(() => ({ data: [] }))));
-  for (const event of stored.flatMap((page) => page.data).sort((a, b) => a.seq - b.seq)) addEvent(event);
+  // The stored status changes and log lines (the charts have their points already), oldest first: every
+  // status change, and the newest LOG_LINES log lines (a note says when older ones are left out).
+  const stored = await Promise.all([storedEvents("status", Infinity), storedEvents("log", LOG_LINES)]);
+  for (const event of stored.flat().sort((a, b) => a.seq - b.seq)) addEvent(event);
+  if (stored[1].skipped) {
+    log.before(h("p", { id: "job-log-skipped", class: "hint" },
+      `${stored[1].skipped} older log lines are not shown (GET /api/v1/jobs/${jobId}/events?type=log has them).`));
+  }
+
+  // Every stored event of one type, page by page; past `keep`, only the newest `keep` (and how many not).
+  async function storedEvents(type, keep) {
+    let events = [];
+    let skipped = 0;
+    for (let after = 0; after !== null;) {
+      const page = await api.get(`/jobs/${jobId}/events`, { after, limit: 5000, type }).catch(() => null);
+      if (!page) break;
+      events.push(...page.data);
+      if (events.length > keep) {
+        skipped += events.length - keep;
+        events = events.slice(-keep);
+      }
+      after = page.next_after;
+    }
+    events.skipped = skipped;
+    return events;
+  }
   loadCheckpoints();
   loadPolicy();
 

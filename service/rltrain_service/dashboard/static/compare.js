@@ -46,12 +46,25 @@ export async function comparePage(h, show, leave, query) {
   const metric = query.get("metric") || "return";
   const kindSelect = h("select", { id: "compare-kind", "aria-label": "Metric kind" },
     ["episode", "eval", "train"].map((k) => h("option", { value: k, selected: k === kind }, k)));
-  const metricInput = h("input", { id: "compare-metric", value: metric, "aria-label": "Metric",
-                                   placeholder: "return, eval_return_mean, pg_loss, ..." });
+  // The metrics these jobs report of the chosen kind (from each one's first metric of that kind).
+  const metricSelect = h("select", { id: "compare-metric", "aria-label": "Metric" },
+    h("option", { value: metric, selected: true }, metric));
+  const fillMetrics = async (chosenKind) => {
+    const firsts = await Promise.all(ids.map((id) => api.get(`/jobs/${id}/metrics`, { kind: chosenKind, limit: 1 })
+      .catch(() => ({ data: [] }))));
+    const names = [...new Set(firsts.flatMap((page) => (page.data.length ? Object.keys(page.data[0].values) : [])))]
+      .sort();
+    const keep = names.includes(metricSelect.value) ? metricSelect.value : names[0];
+    metricSelect.replaceChildren(...(names.length ? names : [metric]).map((name) =>
+      h("option", { value: name, selected: name === keep }, name)));
+    metricSelect.dataset.loaded = chosenKind;
+  };
+  kindSelect.addEventListener("change", () => fillMetrics(kindSelect.value));
+  fillMetrics(kind);
   const picker = h("form", { class: "filters", onsubmit: (event) => {
     event.preventDefault();
-    location.hash = `#/compare?jobs=${ids.join(",")}&kind=${kindSelect.value}&metric=${encodeURIComponent(metricInput.value.trim())}`;
-  } }, kindSelect, metricInput, h("button", { type: "submit" }, "Show"));
+    location.hash = `#/compare?jobs=${ids.join(",")}&kind=${kindSelect.value}&metric=${encodeURIComponent(metricSelect.value)}`;
+  } }, kindSelect, metricSelect, h("button", { type: "submit" }, "Show"));
   const section = h("section", {}, h("h1", {}, `Compare ${ids.length} jobs: ${metric} (${kind})`), picker);
   show(section);
   const series = await Promise.all(ids.map((id) => api.get(`/jobs/${id}/series`, { kind, metric, max_points: 2000 })));
