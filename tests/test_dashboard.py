@@ -15,7 +15,7 @@ from playwright import sync_api as playwright_api
 
 from rltrain_service.db.engine import Database
 from rltrain_service.jobs.events import NewEvent, append_events
-from tests.factories import wait_until
+from tests.factories import add_job, wait_until
 from tests.serving import OPERATOR_KEY, module_server, start_server
 
 CHROMIUM = "/usr/bin/chromium"
@@ -266,6 +266,27 @@ def test_a_job_with_many_log_lines_lists_the_newest_and_says_how_many_it_left_ou
     assert page.locator("#job-log li").last.inner_text() == "info: line 5999"
     # the status history is whole
     assert "succeeded" in page.inner_text("body")
+
+
+def test_a_job_that_waits_for_room_says_why_on_its_page_and_in_the_list(page, http, server):
+    signed_in(page)
+    db = Database(server.database_url)
+    try:  # stored directly: the API refuses what no running worker could ever place
+        job_id = add_job(db, owner="operator", resources={"num_cpus": 64}).id
+    finally:
+        db.dispose()
+    try:
+        wait_until(lambda: http.get(f"/jobs/{job_id}").json()["queued_reason"], 30, "the claim's reason")
+        page.goto(f"/#/jobs/{job_id}")
+        wait_until(lambda: "64 CPUs" in page.inner_text("#job-waiting"), 10, "the reason on the job's page")
+        assert page.inner_text("#job-waiting").startswith("Waiting: ")
+        assert "64 CPUs, device auto" in page.inner_text("#job-summary")
+        page.goto("/#/jobs")
+        hint = page.locator(f"tr[data-job-id='{job_id}'] .waiting")
+        hint.wait_for()
+        assert "64 CPUs" in hint.get_attribute("title")
+    finally:
+        http.post(f"/jobs/{job_id}/cancel")
 
 
 def _all_events(http, job_id: str, type_: str):

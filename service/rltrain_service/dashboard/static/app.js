@@ -175,7 +175,8 @@ function jobRow(job, checked) {
   return h("tr", { dataset: { jobId: job.id } },
     h("td", {}, h("input", { type: "checkbox", value: job.id, checked, "aria-label": `Select ${job.id}` })),
     h("td", {}, h("a", { href: `#/jobs/${job.id}` }, job.name || job.id)),
-    h("td", {}, statusBadge(job.status)),
+    h("td", {}, statusBadge(job.status), job.status === "queued" && job.queued_reason
+      ? h("span", { class: "hint waiting", title: job.queued_reason }, " waiting for room") : ""),
     h("td", {}, job.agent), h("td", {}, job.env),
     h("td", {}, h("progress", { max: 1, value: fraction, "aria-label": `${Math.round(fraction * 100)} %` })),
     h("td", { class: "num" }, number(job.result.best_eval_return)),
@@ -202,6 +203,7 @@ async function jobPage(jobId) {
   const progress = h("progress", { id: "job-progress", max: 1, value: job.progress.fraction || 0 });
   const eta = h("span", { id: "job-eta", class: "hint" });
   const message = h("p", { id: "job-message", role: "status" });
+  const waiting = h("p", { id: "job-waiting", class: "hint" });
   const act = (name) => async () => {
     message.textContent = "";
     try {
@@ -229,6 +231,10 @@ async function jobPage(jobId) {
     statusEl.replaceChildren(statusBadge(job.status, "job-status"));
     progress.value = job.progress.fraction || 0;
     eta.textContent = job.progress.eta_seconds ? `ETA ${Math.round(job.progress.eta_seconds)} s` : "";
+    // Why a queued job waits (what no node has room for now), or that a running one's worker is gone.
+    waiting.textContent = job.status === "queued" && job.queued_reason ? `Waiting: ${job.queued_reason}`
+      : job.status === "running" && job.stale_since ? `Its worker stopped renewing its lease at ${
+        new Date(job.stale_since).toLocaleTimeString()}; the job goes back to the queue when the lease ends.` : "";
     const finished = TERMINAL.has(job.status);
     buttons[0].disabled = finished;
     buttons[1].disabled = job.status !== "running" && job.status !== "queued";
@@ -237,9 +243,12 @@ async function jobPage(jobId) {
 
   show(h("section", { class: "job" },
     h("h1", {}, job.name || job.id, " ", statusEl),
-    h("p", { class: "hint" }, `${job.agent} on ${job.env}, seed ${job.seed}`,
+    h("p", { class: "hint", id: "job-summary" }, `${job.agent} on ${job.env}, seed ${job.seed}; `,
+      `${job.resources.num_cpus} CPU${job.resources.num_cpus === 1 ? "" : "s"}`,
+      job.resources.num_gpus ? `, ${job.resources.num_gpus} GPU` : "", `, device ${job.device}`,
+      job.manifest && job.manifest.device ? ` (trained on ${job.manifest.device})` : "",
       job.group_id ? h("span", {}, ", group ", h("a", { href: `#/groups/${job.group_id}` }, job.group_id)) : ""),
-    h("div", { class: "progress-line" }, progress, eta),
+    h("div", { class: "progress-line" }, progress, eta), waiting,
     h("div", { class: "actions" }, buttons), message,
     charts, policy,
     h("h2", {}, "Checkpoints"),
@@ -312,8 +321,7 @@ async function jobPage(jobId) {
     events.skipped = skipped;
     return events;
   }
-  loadCheckpoints();
-  loadPolicy();
+  loadCheckpoints().then((count) => count && loadPolicy()); // a job without a checkpoint has no policy yet
 
   function addEvent(event) {
     if (event.type === "status" || event.type === "log") {
@@ -351,7 +359,7 @@ async function jobPage(jobId) {
     }
   }
 
-  async function loadCheckpoints() {
+  async function loadCheckpoints() { // returns how many there are
     const list = await api.get(`/jobs/${jobId}/checkpoints`).catch(() => ({ data: [] }));
     checkpoints.replaceChildren(...list.data.map((c) => h("tr", {},
       h("td", {}, c.kind), h("td", { class: "num" }, c.timestep), h("td", { class: "num" }, number(c.eval_return)),
@@ -360,6 +368,7 @@ async function jobPage(jobId) {
         `/jobs/${jobId}/checkpoints/${c.id}/download`, `${jobId}-${c.id}.safetensors`).catch((e) => {
         message.textContent = e.message;
       }) }, "Download")))));
+    return list.data.length;
   }
 
   async function loadPolicy() {
