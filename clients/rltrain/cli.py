@@ -140,7 +140,9 @@ def _job_options(command: Any) -> Any:
         click.option("--cpus", type=float, default=None, help="resources.num_cpus (default 1)."),
         click.option("--gpus", type=float, default=None, help="resources.num_gpus (fractions allowed; default 0)."),
         click.option("--memory", type=int, default=None, help="resources.memory in bytes (default: the estimate)."),
-        click.option("--device", default=None, help="auto | cpu | cuda | cuda:N (default auto)."),
+        click.option("--device", default=None,
+                     help="auto | cpu | cuda | cuda:N (default auto: a GPU when --gpus asks for one and the worker "
+                          "has it; cuda needs --gpus)."),
     ]
     for option in reversed(options):
         command = option(command)

@@ -82,7 +82,9 @@ class JobOptions(StrictModel):
         None, gt=0, le=30 * 86400, description="Fail the job (code timeout) after this much training time."
     )
     resources: Resources = Field(default_factory=Resources, description="What the executor must give the job.")
-    device: str = Field("auto", pattern=DEVICE_PATTERN, description="auto | cpu | cuda | cuda:N.")
+    device: str = Field("auto", pattern=DEVICE_PATTERN,
+                        description="auto (a GPU when resources.num_gpus > 0 and the worker has CUDA, else the CPU) "
+                                    "| cpu | cuda | cuda:N (these need resources.num_gpus).")
 
 
 class JobCreate(JobOptions):
