@@ -235,15 +235,30 @@ def test_a_200k_point_job_loads_within_the_regression_bound(page, http, server):
     finally:
         db.dispose()
     page.goto("/#/jobs")  # the app is loaded; what is timed is opening the job's page
+    drawn = "#chart-return[data-downsampled='true'][data-points='2000']"
+    # In the page: from the navigation to the chart holding its 2,000 buckets, by the page's own clock
+    # (Playwright notices the change later: up to 0.5 s later in Firefox over WebDriver BiDi).
+    page.evaluate("""({ drawn, hash }) => {
+        window.chartDrawnAfter = null;
+        const started = performance.now();
+        new MutationObserver((_, observer) => {
+            if (document.querySelector(drawn)) {
+                window.chartDrawnAfter = (performance.now() - started) / 1000;
+                observer.disconnect();
+            }
+        }).observe(document.body, { subtree: true, childList: true, attributes: true });
+        location.hash = hash;
+    }""", {"drawn": drawn, "hash": f"#/jobs/{job_id}"})
     started = time.perf_counter()
-    page.evaluate(f"location.hash = '#/jobs/{job_id}'")
-    page.wait_for_selector("#chart-return[data-downsampled='true'][data-points='2000']")
-    elapsed = time.perf_counter() - started
-    print(f"the job page drew 200k points in {elapsed:.2f} s")
-    # Issue 12 asks for under 1 s here. Measured: ninth session under 1 s; tenth 1.9 s (a slow day: SQLite's
-    # NTILE and GROUP BY in GET /series took 1.4-1.8 s of it); eleventh 0.86 s in Chromium, 1.01 s in
-    # Firefox (GET /series 0.3-0.4 s). This bound catches a regression without failing CI on a slow day.
-    assert elapsed < REGRESSION_BOUND_SECONDS, f"the job page took {elapsed:.2f} s to draw 200k points"
+    page.wait_for_selector(drawn)
+    observed = time.perf_counter() - started
+    in_page = page.evaluate("window.chartDrawnAfter")
+    print(f"the job page drew 200k points in {in_page:.2f} s (Playwright saw it after {observed:.2f} s)")
+    # Issue 12 asks for under 1 s. Measured: ninth session under 1 s; tenth 1.9 s (a slow day: SQLite's
+    # NTILE and GROUP BY in GET /series took 1.4-1.8 s of it); twelfth, with numpy's buckets and the
+    # events' kind index, 0.42-0.83 s in the page (README). This bound catches a regression without
+    # failing CI on a slow day.
+    assert in_page < REGRESSION_BOUND_SECONDS, f"the job page took {in_page:.2f} s to draw 200k points"
 
 
 def test_a_job_with_many_log_lines_lists_the_newest_and_says_how_many_it_left_out(page, http, server):

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sqlalchemy import update
 
+from rltrain_service.db.models import EVENTS
 from rltrain_service.jobs.events import NewEvent, append_events
 from rltrain_service.jobs.series import downsample
 
@@ -68,6 +70,37 @@ def test_series_equals_the_metrics_and_bounds_a_long_job(api, db, run_queue):
     reference = downsample(np.arange(1, 200_001), np.array([float(i % 97) for i in range(1, 200_001)]), 2000)
     assert body["timestep"] == reference.timestep and body["min"] == reference.min and body["max"] == reference.max
     assert body["value"] == pytest.approx(reference.value, rel=1e-12)
+
+
+def test_series_takes_only_the_kinds_points_that_carry_the_metric_and_are_not_superseded(api, db):
+    """Other kinds, episode metrics without ``return`` and superseded ones are interleaved with the points;
+    the series (bucketed by numpy on SQLite, by SQL on PostgreSQL) is ``downsample`` of the points alone."""
+    job = add_job(db, owner="alice")
+    events, timesteps, values = [], [], []
+    for i in range(1, 3001):
+        if i % 7 == 0:
+            events.append(NewEvent("metric", {"values": {"eval_return_mean": 1.0}}, kind="eval", timestep=i, episode=i))
+        elif i % 5 == 0:
+            events.append(NewEvent("metric", {"values": {"length": 3.0}}, kind="episode", timestep=i, episode=i))
+        else:
+            events.append(NewEvent("metric", {"values": {"return": (i * 37 % 101) / 4}}, kind="episode",
+                                   timestep=i, episode=i))
+            timesteps.append(i)
+            values.append((i * 37 % 101) / 4)
+    with db.write() as session:
+        append_events(session, job.id, events)
+        last = append_events(session, job.id, [NewEvent("metric", {"values": {"return": 1e6}}, kind="episode",
+                                                        timestep=9_999, episode=9_999)])
+        session.execute(update(EVENTS).where(EVENTS.c.job_id == job.id, EVENTS.c.seq == last).values(superseded=True))
+    for max_points in (70, 5000):
+        body = api.get(f"/api/v1/jobs/{job.id}/series", params={"metric": "return", "max_points": max_points}).json()
+        want = downsample(np.array(timesteps), np.array(values), max_points)
+        assert body["points"] == len(values) and body["downsampled"] == (max_points < len(values))
+        assert body["timestep"] == want.timestep and body["min"] == want.min and body["max"] == want.max
+        assert body["value"] == pytest.approx(want.value, rel=1e-12)
+        assert body["last_seq"] == last
+    empty = api.get(f"/api/v1/jobs/{job.id}/series", params={"kind": "train", "metric": "loss"}).json()
+    assert empty["points"] == 0 and empty["timestep"] == [] and empty["last_seq"] == last
 
 
 def test_series_refuses_bad_input_and_other_owners(api, db):

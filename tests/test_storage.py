@@ -31,7 +31,9 @@ def test_schema_comes_from_alembic_at_head(db):
     tables = set(inspect(db.engine).get_table_names())
     assert {"jobs", "events", "checkpoints", "api_keys", "executors", "alembic_version"} <= tables
     with db.read() as session:
-        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0009"
+        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0010"
+    indexes = {index["name"] for index in inspect(db.engine).get_indexes("events")}
+    assert {"ix_events_job_type_seq", "ix_events_job_type_kind_seq"} <= indexes
 
 
 def test_sqlite_runs_with_wal_busy_timeout_and_foreign_keys(tmp_path):

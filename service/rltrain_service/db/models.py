@@ -215,6 +215,7 @@ class Event(Base):
     __table_args__ = (
         UniqueConstraint("job_id", "seq", name="uq_events_job_seq"),
         Index("ix_events_job_type_seq", "job_id", "type", "seq"),
+        Index("ix_events_job_type_kind_seq", "job_id", "type", "kind", "seq"),  # one kind's metrics, in order
     )
 
 
