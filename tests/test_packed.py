@@ -296,9 +296,12 @@ def test_packed_group_trains_each_seed_as_its_own_job(client):
 
 @pytest.mark.timeout(240)
 def test_a_packed_worker_takes_the_groups_next_seed_when_one_finishes(client):
-    # 2 workers, packs of 2, 5 seeds, each stopping once solved (at different steps): the fifth waits
-    # until a seed of either pack has finished, and takes its place beside the one still training.
-    group = client.submit_group(seeds=[0, 1, 2, 3, 4], pack=2, agent="ppo", env="CartPole-v1",
+    # 2 workers, packs of 2, 5 seeds, each stopping once solved: the fifth waits until a seed of either
+    # pack has finished, and takes its place beside the one still training. The packs are (0, 2) and
+    # (3, 4): in each, one seed solves at about 12.5k steps and the other trains on past 25k, so whichever
+    # pack frees a place first, the fifth (seed 1) has a partner. (Seeds 0 and 1 solve at the same
+    # rollout: packed together they would leave together, and the fifth would train alone.)
+    group = client.submit_group(seeds=[0, 2, 3, 4, 1], pack=2, agent="ppo", env="CartPole-v1",
                                 total_timesteps=100_000, stop_on_eval_return=475.0,
                                 eval={"every_timesteps": 2500, "episodes": 10})
     done = client.wait_group(group.id, timeout=180, poll_interval=0.2)

@@ -57,6 +57,7 @@ from rltrain_service.agents.base import TrainingContext
 from rltrain_service.agents.common import encode_observations
 from rltrain_service.agents.onpolicy import Rollout, VectorCollector, bootstrap_truncated, compute_gae
 from rltrain_service.agents.ppo import PPO, MinibatchTerms, approx_kl, loss_gradients, update_stats
+from rltrain_service.envs.cartpole import FastCartPoleVectorEnv
 from rltrain_service.envs.catalog import make_vec_env
 
 #: The agents whose seeds can be packed.
@@ -429,17 +430,17 @@ _CARTPOLE_SETTINGS = ("gravity", "masscart", "masspole", "length", "force_mag", 
 
 
 def merged_cartpole(vector_envs: list[gym.vector.VectorEnv]) -> gym.vector.VectorEnv | None:
-    """The seeds' evaluation envs, just reset, as one Gymnasium ``CartPoleVectorEnv`` holding all their
-    states: one step of its elementwise physics moves every seed's envs, where stepping each seed's own
-    costs its Python and numpy overhead once per seed (most of a packed evaluation's time,
-    docs/benchmarks.md). Each env starts where its own seed's reset put it, so each episode is the one it
+    """The seeds' evaluation envs, just reset, as one CartPole vector env (``FastCartPoleVectorEnv``)
+    holding all their states: one step of its elementwise physics moves every seed's envs, where stepping
+    each seed's own costs its Python and numpy overhead once per seed (most of a packed evaluation's
+    time, docs/benchmarks.md). Each env starts where its own seed's reset put it, so each episode is the one it
     would be alone; an evaluation counts each env's first episode only, so the merged env's autoresets
-    (from its own random stream) never count. None unless every one is an unwrapped ``CartPoleVectorEnv``
+    (from its own random stream) never count. None unless every one is an unwrapped CartPole vector env
     with the same settings; the seeds' envs then step one by one. ``tests/test_packed.py`` holds packed
     evaluations equal to solo ones bit for bit."""
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
-    if len(vector_envs) < 2 or any(type(e) is not CartPoleVectorEnv for e in vector_envs):
+    if len(vector_envs) < 2 or any(type(e) not in (CartPoleVectorEnv, FastCartPoleVectorEnv) for e in vector_envs):
         return None
     first = cast(CartPoleVectorEnv, vector_envs[0])
 
@@ -448,9 +449,9 @@ def merged_cartpole(vector_envs: list[gym.vector.VectorEnv]) -> gym.vector.Vecto
 
     if any(settings(e) != settings(first) for e in vector_envs):
         return None
-    merged = CartPoleVectorEnv(num_envs=sum(e.num_envs for e in vector_envs),
-                               max_episode_steps=first.max_episode_steps,
-                               sutton_barto_reward=first._sutton_barto_reward)
+    merged = FastCartPoleVectorEnv(num_envs=sum(e.num_envs for e in vector_envs),
+                                   max_episode_steps=first.max_episode_steps,
+                                   sutton_barto_reward=first._sutton_barto_reward)
     if settings(merged) != settings(first):
         merged.close()
         return None

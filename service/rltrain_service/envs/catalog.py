@@ -15,6 +15,7 @@ import gymnasium as gym
 from gymnasium import spaces
 from pydantic import BaseModel, ConfigDict, Field
 
+from rltrain_service.envs.cartpole import FastCartPoleVectorEnv
 from rltrain_service.envs.gridworld import register_gridworld
 
 
@@ -127,10 +128,15 @@ def make_env(env_id: str, kwargs: dict[str, Any] | None = None, **extra: Any) ->
 
 
 def make_vec_env(env_id: str, kwargs: dict[str, Any] | None, n_envs: int) -> gym.vector.VectorEnv:
-    """``n_envs`` copies of an allowed env: Gymnasium's own vectorised implementation where the env has
-    one (CartPole), else a synchronous vector env in this process."""
+    """``n_envs`` copies of an allowed env: CartPole's lean vector env (envs/cartpole.py, Gymnasium's
+    ``CartPoleVectorEnv`` with a step of fewer numpy calls, tested equal to it); Gymnasium's own
+    vectorised implementation where another env has one; else a synchronous vector env in this process."""
     entry = get_env_entry(env_id)
     resolved = entry.kwargs_model.model_validate(kwargs or {}).model_dump()
+    if env_id == "CartPole-v1":
+        envs = FastCartPoleVectorEnv(num_envs=n_envs, **resolved)
+        envs.spec = gym.spec(env_id)
+        return envs
     if gym.spec(env_id).vector_entry_point is not None:
         return gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", **resolved)
     return gym.vector.SyncVectorEnv([lambda: entry.make(resolved) for _ in range(n_envs)])
