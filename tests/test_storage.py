@@ -333,8 +333,8 @@ def test_writers_in_one_process_take_turns_before_asking_sqlite_for_its_lock(tmp
     db = Database(url, lock_timeout=0.5)
     asked: list[str] = []
     real_take = engine.take_write_lock
-    monkeypatch.setattr(engine, "take_write_lock",
-                        lambda raw, timeout: (asked.append(threading.current_thread().name), real_take(raw, timeout)))
+    monkeypatch.setattr(engine, "take_write_lock", lambda raw, timeout, **kw: (
+        asked.append(threading.current_thread().name), real_take(raw, timeout, **kw)))
     holding, release = threading.Event(), threading.Event()
 
     def first() -> None:
@@ -369,4 +369,48 @@ def test_writers_in_one_process_take_turns_before_asking_sqlite_for_its_lock(tmp
     holder.join(5)
     waiter.join(5)
     assert outcome == ["wrote"] and asked == ["first", "second"]
+    db.dispose()
+
+
+def test_a_write_waits_at_most_the_lock_timeout_in_all_for_its_turn_and_sqlites_lock(tmp_path):
+    """Another process holds SQLite's write lock; two writes of this process start together. The second
+    waits for its turn while the first waits for the lock: both give up after one lock timeout, not the
+    second after two (its turn, then the lock again); the connection keeps its busy timeout."""
+    import sqlite3
+    import threading
+
+    from rltrain_service.db.faults import transient_reason
+    from rltrain_service.db.migrate import upgrade_to_head
+
+    path = tmp_path / "deadline.db"
+    upgrade_to_head(f"sqlite:///{path}")
+    db = Database(f"sqlite:///{path}", lock_timeout=1.0)
+    other_process = sqlite3.connect(path, isolation_level=None)
+    other_process.execute("BEGIN IMMEDIATE")
+    outcomes: dict[str, tuple[float, object]] = {}
+
+    def write(name: str) -> None:
+        started = time.monotonic()
+        try:
+            with db.write() as session:
+                session.execute(text("SELECT 1"))
+            outcome: object = "wrote"
+        except Exception as exc:  # noqa: BLE001 - the test inspects it
+            outcome = exc
+        outcomes[name] = (time.monotonic() - started, outcome)
+
+    threads = [threading.Thread(target=write, args=(name,)) for name in ("first", "second")]
+    for thread in threads:
+        thread.start()
+        time.sleep(0.05)
+    for thread in threads:
+        thread.join(10)
+    other_process.rollback()
+    for name, (elapsed, outcome) in outcomes.items():
+        assert transient_reason(outcome) == "the database is locked by another process", (name, outcome)
+        assert elapsed < 1.5, f"the {name} write gave up after {elapsed:.2f} s (lock timeout 1 s)"
+    with db.engine.connect() as connection:
+        assert connection.exec_driver_sql("PRAGMA busy_timeout").scalar() == 1000
+    with db.write() as session:  # and the lock, free again, is taken at once
+        session.execute(text("SELECT 1"))
     db.dispose()

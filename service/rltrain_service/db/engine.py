@@ -30,6 +30,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
 
 _READ_OPTION = "rltrain_read_only"
+#: SQLite: when this thread's write must give up (its turn and SQLite's lock share one lock timeout).
+_WRITE_DEADLINE = threading.local()
 #: Seconds a SQLite write waits for another process's write lock before it fails as a transient fault
 #: (workers retry it, the API answers 503): the ``database_lock_timeout`` setting's default.
 DEFAULT_LOCK_TIMEOUT = 10.0
@@ -87,13 +89,20 @@ class Database:
         if turn is None:
             yield
             return
-        if not turn.acquire(timeout=self.lock_timeout):
-            # what BEGIN IMMEDIATE raises when another process holds the lock as long: a transient fault
-            raise OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked"))
+        outermost = getattr(_WRITE_DEADLINE, "at", None) is None
+        if outermost:  # the wait for the turn and then for SQLite's lock together take at most lock_timeout
+            _WRITE_DEADLINE.at = time.monotonic() + self.lock_timeout
         try:
-            yield
+            if not turn.acquire(timeout=self.lock_timeout):
+                # what BEGIN IMMEDIATE raises when another process holds the lock as long: a transient fault
+                raise OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked"))
+            try:
+                yield
+            finally:
+                turn.release()
         finally:
-            turn.release()
+            if outermost:
+                _WRITE_DEADLINE.at = None
 
     @contextmanager
     def read(self) -> Iterator[Session]:
@@ -163,11 +172,14 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
         if connection.get_execution_options().get(_READ_OPTION):
             connection.exec_driver_sql("BEGIN")
         else:
-            take_write_lock(connection.connection.driver_connection, busy_timeout_ms / 1000)
+            deadline = getattr(_WRITE_DEADLINE, "at", None)  # set by Database.write: what its turn left
+            timeout = busy_timeout_ms / 1000 if deadline is None else max(deadline - time.monotonic(), 0.0)
+            take_write_lock(connection.connection.driver_connection, timeout, restore_ms=busy_timeout_ms)
 
 
-def take_write_lock(raw: Any, timeout: float) -> None:
-    """``BEGIN IMMEDIATE`` on a sqlite3 connection, waiting up to ``timeout`` seconds for another writer.
+def take_write_lock(raw: Any, timeout: float, restore_ms: int | None = None) -> None:
+    """``BEGIN IMMEDIATE`` on a sqlite3 connection, waiting up to ``timeout`` seconds for another writer;
+    the connection's busy timeout is ``restore_ms`` afterwards (default: ``timeout``).
 
     SQLite's own busy handler (what ``busy_timeout`` installs) sleeps 1, 2, 5, 10, ... then 100 ms between
     tries, so a lock held a few milliseconds could cost a waiting request 100 ms or more, and under load
@@ -189,5 +201,5 @@ def take_write_lock(raw: Any, timeout: float) -> None:
             time.sleep(delay)
             delay = min(delay * 1.5, 0.002)
     finally:
-        raw.execute(f"PRAGMA busy_timeout={int(timeout * 1000)}")
+        raw.execute(f"PRAGMA busy_timeout={int(timeout * 1000) if restore_ms is None else restore_ms}")
 

@@ -2,12 +2,13 @@
 
 Gymnasium's ``CartPoleVectorEnv.step`` is the reference: the seed's CartPole, all sub-envs at once. Its
 arithmetic is a few dozen numpy calls on arrays of ``num_envs`` numbers, so its cost is the calls, not
-the numbers (about 80 us a step here whatever the number of envs), and a PPO CartPole job spends about
-a third of its time there. ``FastCartPoleVectorEnv.step`` gives the same numbers bit for bit with fewer
-calls: it checks the actions with one integer shift instead of ``action_space.contains``, picks the
-force with one ``where``, tests the bounds on absolute values, runs the autoreset only on a step that
-has one to do, and masks with in-place ``&=`` rather than boolean indexing (``tests/test_cartpole.py`` steps both side by side, through resets and time
-limits, and compares every array). Anything it does not cover (another integrator, actions of another
+the numbers (80-130 us a step here whatever the number of envs), and a PPO CartPole job spends 28 % of
+its time there (bench/cartpole.py; docs/benchmarks.md). ``FastCartPoleVectorEnv.step`` gives the same
+numbers bit for bit with fewer calls: it checks the actions with one integer shift instead of
+``action_space.contains``, picks the force with one ``where``, tests the bounds on absolute values,
+runs the autoreset only on a step that has one to do, and masks with in-place ``&=`` rather than
+boolean indexing (``tests/test_cartpole.py`` steps both side by side, through resets and time limits,
+and compares every array's bytes). Anything it does not cover (another integrator, actions of another
 dtype) goes to the reference step.
 """
 
