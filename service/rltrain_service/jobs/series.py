@@ -37,7 +37,7 @@ def read_series(db: Database, job_id: str, kind: str, metric: str, max_points: i
     PostgreSQL buckets in the database (``NTILE`` over the points in order, then one row per bucket), so
     only the buckets travel over the wire. SQLite, in this process, hands over the points and numpy
     buckets them (``downsample``): SQLite's window function and ``GROUP BY`` cost more than the rows
-    (0.34 s against 0.52 s for 200k points here, docs/benchmarks.md). ``tests/test_series.py`` holds
+    (0.35 s against 0.50 s for 200k points here, docs/benchmarks.md). ``tests/test_series.py`` holds
     both equal to ``downsample``."""
     events = EVENTS.c
     # One JSON path (a path of two steps makes SQLite re-serialise each row's values object).
