@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -132,6 +134,38 @@ def test_one_update_matches_solo_updates(env, overrides):
             torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=2e-6)
         for name, value in expected[s].items():
             assert got[s][name] == pytest.approx(value, rel=1e-4, abs=1e-6), name
+
+
+def _resident_mib() -> float:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def test_an_update_of_many_small_minibatches_leaves_the_heap_as_it_found_it():
+    """A sweep's trial (256x256 nets, 4,096 samples in minibatches of 16: 256 steps an epoch) once grew
+    the worker ~75 MB/s until ``memory_limit`` ended it: every minibatch's small kept statistics sat
+    between its large freed gradient buffers, so glibc could neither reuse nor return them (0.5 GiB
+    after 4 epochs here; the same seeds alone stay flat)."""
+    hp = {"n_envs": 32, "n_steps": 128, "batch_size": 16, "hidden_sizes": [256, 256], "activation": "relu",
+          "n_epochs": 4}
+    runs = solo_runs([spec(seed, hyperparameters=hp) for seed in range(3)])
+    model = PackedActorCritic([run.agent for run in runs])
+    S, T = 3, 32 * 128
+    g = torch.Generator().manual_seed(0)
+    valid = torch.ones(S, T)
+    valid[1, -7:] = 0  # one seed's last minibatch is padded
+    rollout = Rollout(torch.randn(S, T, 4, generator=g), torch.randint(0, 2, (S, T), generator=g),
+                      -torch.rand(S, T, generator=g), torch.randn(S, T, generator=g),
+                      torch.randn(S, T, generator=g), torch.randn(S, T, generator=g), valid)
+    fixed = (torch.full((S, 1), 0.2), torch.full((S,), 1e-4), torch.ones(S, dtype=torch.bool))
+    params = runs[0].agent.hp
+    update_packed(model, params.model_copy(update={"n_epochs": 1}), rollout, *fixed,
+                  [torch.Generator().manual_seed(s) for s in range(S)])  # warm: buffers, allocator
+    before = _resident_mib()
+    stats = update_packed(model, params, rollout, *fixed, [torch.Generator().manual_seed(s) for s in range(S)])
+    grown = _resident_mib() - before
+    assert all(s is not None and np.isfinite(s["v_loss"]) for s in stats)
+    assert grown < 100, f"the update left {grown:.0f} MiB more resident"
 
 
 def test_packed_adam_equals_torch_adam_and_skips_inactive_seeds():

@@ -258,20 +258,24 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: tor
         one_hot = torch.zeros(*rollout.actions.shape, model.n_actions)
         one_hot.scatter_(-1, rollout.actions.unsqueeze(-1), 1.0)
     running = updating.clone()  # seeds whose epochs go on (target_kl stops each on its own)
-    kept: list[tuple[MinibatchTerms, torch.Tensor]] = []  # each minibatch's terms, and whose they are
+    # Each epoch's minibatch terms go into buffers of their own, allocated once per epoch: kept as one
+    # small tensor per minibatch, they sat between the large freed gradient buffers, and glibc could
+    # neither reuse nor return that memory (tests/test_packed.py, the heap test).
+    kept: list[tuple[MinibatchTerms, torch.Tensor]] = []  # each epoch's terms, and whose they are
+    batches = max(-(-index.numel() // B) for index in indexes)
+    width = batches * B
     for _ in range(hp.n_epochs):
         if not bool(running.any()):
             break
         # A seed whose epochs have ended draws no permutation, as alone it would not.
         orders = [index[torch.randperm(index.numel(), generator=g)] if bool(going) else index
                   for index, g, going in zip(indexes, shuffles, running, strict=True)]
-        batches = max(-(-order.numel() // B) for order in orders)
-        width = batches * B
         # Padding repeats a seed's first sample (masked out): real numbers, so 0 * padding stays 0.
         padded = torch.stack([torch.cat([o, o[:1].expand(width - o.numel())]) if o.numel() else
                               o.new_zeros(width) for o in orders])
         present = torch.stack([torch.arange(width) < o.numel() for o in orders]).float()
-        epoch: list[tuple[MinibatchTerms, torch.Tensor]] = []
+        whose = (present * running.unsqueeze(1)).bool()  # a minibatch's samples that count
+        epoch: MinibatchTerms | None = None
         for k in range(batches):
             mb, mask = padded[:, k * B:(k + 1) * B], present[:, k * B:(k + 1) * B] * running.unsqueeze(1)
             active = mask.any(1)
@@ -284,12 +288,14 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: tor
                                                 old_values, clip, None if one_hot is None else one_hot[seeds, mb],
                                                 mask)
             model.adam_step(grads, lr, active, hp.max_grad_norm, (0.9, 0.999), 1e-5)
-            epoch.append((terms, mask.bool()))
-        kept += epoch
-        if hp.target_kl is not None and epoch:
-            joined, whose = _joined(epoch)
+            epoch = _terms_buffers(terms, width) if epoch is None else epoch
+            _write_terms(epoch, terms, k * B)
+        if epoch is None:
+            continue
+        kept.append((epoch, whose))
+        if hp.target_kl is not None:
             for s in torch.nonzero(running).squeeze(1).tolist():
-                if bool(whose[s].any()) and float(approx_kl([_select(joined, whose[s], s)])) > hp.target_kl:
+                if bool(whose[s].any()) and float(approx_kl([_select(epoch, whose[s], s)])) > hp.target_kl:
                     running[s] = False
     stats: list[dict[str, float] | None] = [None] * S
     if kept:
@@ -299,8 +305,31 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: tor
     return stats
 
 
+def _term_tensors(terms: MinibatchTerms) -> list[torch.Tensor]:
+    """Every tensor of ``terms``, a categorical's (p, log p) as two."""
+    entropy = list(terms.entropy) if isinstance(terms.entropy, tuple) else [terms.entropy]
+    return [terms.unclipped, terms.clipped, terms.value_error, terms.ratio, terms.log_ratio, *entropy]
+
+
+def _terms_buffers(like: MinibatchTerms, width: int) -> MinibatchTerms:
+    """Zeroed packed terms of ``width`` samples per seed, shaped as the minibatch terms ``like``."""
+    def buffer(t: torch.Tensor) -> torch.Tensor:
+        return t.new_zeros(t.shape[0], width, *t.shape[2:])
+
+    entropy = like.entropy
+    held = (buffer(entropy[0]), buffer(entropy[1])) if isinstance(entropy, tuple) else buffer(entropy)
+    return MinibatchTerms(buffer(like.unclipped), buffer(like.clipped), buffer(like.value_error),
+                          buffer(like.ratio), buffer(like.log_ratio), held)
+
+
+def _write_terms(into: MinibatchTerms, terms: MinibatchTerms, start: int) -> None:
+    """Copy a minibatch's terms into samples ``start`` onward of each seed's row of ``into``."""
+    for buffer, part in zip(_term_tensors(into), _term_tensors(terms), strict=True):
+        buffer[:, start:start + part.shape[1]] = part
+
+
 def _joined(minibatches: list[tuple[MinibatchTerms, torch.Tensor]]) -> tuple[MinibatchTerms, torch.Tensor]:
-    """Packed minibatches' terms side by side along the sample dimension, and whose samples they are."""
+    """Packed terms side by side along the sample dimension, and whose samples they are."""
     terms = [t for t, _ in minibatches]
     entropy: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
     if isinstance(terms[0].entropy, tuple):
