@@ -1,10 +1,12 @@
-"""API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50] [--pace S]``.
+"""API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50] [--pace S]
+[--training 2]``.
 
 One ``rltrain serve`` with 2 workers on a fresh SQLite file. Idle: one client, nothing training, GET
-/jobs/{id} and POST /jobs one after another. Loaded: both workers training a long PPO job, ``--sockets``
-WebSockets following those jobs, and ``--clients`` clients submitting ``--jobs`` jobs between them,
-each reading its job back 3 times after every submission. Prints p50 / p95 / p99 per request kind and
-phase, measured in this process (the clients share its one event loop and the machine's cores).
+/jobs/{id} and POST /jobs one after another. Loaded: ``--training`` workers (both by default) training a
+long PPO job, ``--sockets`` WebSockets following those jobs, and ``--clients`` clients submitting
+``--jobs`` jobs between them, each reading its job back 3 times after every submission. Prints p50 /
+p95 / p99 per request kind and phase, measured in this process (the clients share its one event loop
+and the machine's cores).
 
 By default the load is a closed loop: each client sends its next request as soon as the last is
 answered, so the API runs flat out and a request's latency is mostly its wait behind the other
@@ -71,12 +73,13 @@ async def idle(client: httpx.AsyncClient, n: int) -> dict[str, list[float]]:
 
 
 async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int,
-                 sockets: int, pace: float) -> dict[str, list[float]]:
-    long_ids = [(await client.post("/api/v1/jobs", json={**LONG_JOB, "seed": i})).json()["id"] for i in range(2)]
+                 sockets: int, pace: float, training: int = 2) -> dict[str, list[float]]:
+    long_ids = [(await client.post("/api/v1/jobs", json={**LONG_JOB, "seed": i})).json()["id"]
+                for i in range(training)]
     deadline = time.monotonic() + 60
     while True:
         statuses = [(await client.get(f"/api/v1/jobs/{j}")).json()["status"] for j in long_ids]
-        if statuses == ["running", "running"]:
+        if statuses == ["running"] * training:
             break
         assert time.monotonic() < deadline, f"the long jobs did not start: {statuses}"
         await asyncio.sleep(0.2)
@@ -93,8 +96,8 @@ async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int
                 except TimeoutError:
                     pass
 
-    followers = [asyncio.create_task(follow(long_ids[i % 2])) for i in range(sockets)]
-    await asyncio.sleep(3.0)  # the sockets have replayed and follow live
+    followers = [asyncio.create_task(follow(long_ids[i % training])) for i in range(sockets if training else 0)]
+    await asyncio.sleep(3.0 if followers else 0.0)  # the sockets have replayed and follow live
     gets: list[float] = []
     posts: list[float] = []
     per_client = jobs // clients
@@ -134,7 +137,8 @@ async def measure(url: str, args: argparse.Namespace, pids: dict[str, list[int]]
         quiet = await idle(client, 200)
         before = {name: sum(_cpu_seconds(p) for p in group) for name, group in pids.items()}
         own, wall = time.process_time(), time.perf_counter()
-        busy = await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets, args.pace)
+        busy = await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets, args.pace,
+                            args.training)
         wall = time.perf_counter() - wall
         used = {name: sum(_cpu_seconds(p) for p in group) - before[name] for name, group in pids.items()}
         used["clients (this process)"] = time.process_time() - own
@@ -149,9 +153,11 @@ def main() -> None:
     parser.add_argument("--sockets", type=int, default=50)
     parser.add_argument("--pace", type=float, default=0.0,
                         help="seconds between one client's rounds (an open loop); 0: a closed loop (the default)")
+    parser.add_argument("--training", type=int, default=2, choices=(0, 1, 2),
+                        help="long PPO jobs the 2 workers train meanwhile (0: none, and no sockets either)")
     args = parser.parse_args()
     env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000"}
-    with running_service(workers=2, extra_env=env) as service:
+    with running_service(workers=2, extra_env=env) as service:  # a worker with no long job trains small ones
         pids = {"api": [service.api_pid], "workers": service.worker_pids}
         results = asyncio.run(measure(service.url, args, pids))
     load = "as fast as answered (closed loop)"
@@ -159,7 +165,8 @@ def main() -> None:
         offered = args.clients * 4 / args.pace
         load = f"each starting a round every {args.pace:g} s (open loop, {offered:.0f} requests/s offered)"
     print(f"API latency, ms, on {machine()}: 1 client idle; then {args.clients} clients submitting {args.jobs} jobs "
-          f"(each read back 3 times) {load}, {args.sockets} sockets following, 2 workers training")
+          f"(each read back 3 times) {load}, {args.sockets if args.training else 0} sockets following, "
+          f"{args.training} of 2 workers training a long job")
     print("| phase | request | n | p50 | p95 | p99 | mean | server p50 | server p99 |")
     print("|---|---|---|---|---|---|---|---|---|")
     for phase, kinds in results.items():
