@@ -64,6 +64,18 @@ def database_url(request, tmp_path) -> Iterator[str]:
     generator.close()
 
 
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def unmigrated_database_url(request, tmp_path) -> Iterator[str]:
+    """An empty database with no schema yet, for migration tests: SQLite under tmp_path, or a fresh
+    PostgreSQL schema."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'old.db'}"
+        return
+    generator = _postgres_schema_url()
+    yield next(generator)
+    generator.close()
+
+
 @pytest.fixture
 def settings(tmp_path, database_url) -> Settings:
     return Settings(

@@ -217,11 +217,11 @@ def test_cancel_from_the_page_cancels_the_job(page, http):
     assert http.get(f"/jobs/{job_id}").json()["status"] == "cancelled"
 
 
-#: The 200k-point job page's bound in CI (the target, 1 s, is not met on every machine: see the test).
-REGRESSION_BOUND_SECONDS = 3.0
+#: How soon the 200k-point job's chart must be drawn: issue 12's target.
+PAGE_LOAD_SECONDS = 1.0
 
 
-def test_a_200k_point_job_loads_within_the_regression_bound(page, http, server):
+def test_a_200k_point_job_loads_in_under_a_second(page, http, server):
     signed_in(page)
     job_id = submit(http, agent="q_learning", env="GridWorld-v0", total_episodes=5, seed=0)
     wait_for_status(http, job_id, "succeeded")
@@ -254,11 +254,12 @@ def test_a_200k_point_job_loads_within_the_regression_bound(page, http, server):
     observed = time.perf_counter() - started
     in_page = page.evaluate("window.chartDrawnAfter")
     print(f"the job page drew 200k points in {in_page:.2f} s (Playwright saw it after {observed:.2f} s)")
-    # Issue 12 asks for under 1 s. Measured: ninth session under 1 s; tenth 1.9 s (a slow day: SQLite's
-    # NTILE and GROUP BY in GET /series took 1.4-1.8 s of it); twelfth, with numpy's buckets and the
-    # events' kind index, 0.42-0.83 s in the page (README). This bound catches a regression without
-    # failing CI on a slow day.
-    assert in_page < REGRESSION_BOUND_SECONDS, f"the job page took {in_page:.2f} s to draw 200k points"
+    # Issue 12 asks for under 1 s. Measured: twelfth session 0.42-0.89 s in the page and up to 1.36 s by
+    # Playwright's clock (GET /series read 200k event rows: 0.35 s); thirteenth, with the series read
+    # from its packed chunks (jobs/metric_chunks.py), 0.13-0.17 s in the page, 0.22-0.27 s seen by
+    # Playwright (Chromium and Firefox): the target holds on both clocks with a margin of ~4x.
+    assert in_page < PAGE_LOAD_SECONDS, f"the job page took {in_page:.2f} s to draw 200k points"
+    assert observed < PAGE_LOAD_SECONDS, f"Playwright saw the 200k-point chart after {observed:.2f} s"
 
 
 def test_a_job_with_many_log_lines_lists_the_newest_and_says_how_many_it_left_out(page, http, server):

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sqlalchemy import update
+from sqlalchemy import func, select
 
-from rltrain_service.db.models import EVENTS
-from rltrain_service.jobs.events import NewEvent, append_events
-from rltrain_service.jobs.series import downsample
+from rltrain_service.db.models import METRIC_CHUNKS
+from rltrain_service.jobs.events import NewEvent, append_events, supersede_metrics_after
+from rltrain_service.jobs.series import downsample, read_series
 
 from .factories import add_job, gridworld_spec
 
@@ -74,7 +74,7 @@ def test_series_equals_the_metrics_and_bounds_a_long_job(api, db, run_queue):
 
 def test_series_takes_only_the_kinds_points_that_carry_the_metric_and_are_not_superseded(api, db):
     """Other kinds, episode metrics without ``return`` and superseded ones are interleaved with the points;
-    the series (bucketed by numpy on SQLite, by SQL on PostgreSQL) is ``downsample`` of the points alone."""
+    the series (read from the packed copy, ``metric_chunks``) is ``downsample`` of the points alone."""
     job = add_job(db, owner="alice")
     events, timesteps, values = [], [], []
     for i in range(1, 3001):
@@ -91,7 +91,7 @@ def test_series_takes_only_the_kinds_points_that_carry_the_metric_and_are_not_su
         append_events(session, job.id, events)
         last = append_events(session, job.id, [NewEvent("metric", {"values": {"return": 1e6}}, kind="episode",
                                                         timestep=9_999, episode=9_999)])
-        session.execute(update(EVENTS).where(EVENTS.c.job_id == job.id, EVENTS.c.seq == last).values(superseded=True))
+        assert supersede_metrics_after(session, job.id, last - 1) == 1  # as a resume past it would
     for max_points in (70, 5000):
         body = api.get(f"/api/v1/jobs/{job.id}/series", params={"metric": "return", "max_points": max_points}).json()
         want = downsample(np.array(timesteps), np.array(values), max_points)
@@ -126,3 +126,53 @@ def test_stored_events_filter_by_type(api, run_queue):
         assert only == [e for e in every if e["type"] == kind] and only
     bad = api.get(f"/api/v1/jobs/{job_id}/events", params={"type": "nonsense"})
     assert bad.status_code == 422 and "type" in bad.text
+
+
+def _chunk_rows(db, job_id: str, name: str) -> int:
+    with db.read() as session:
+        return session.scalar(select(func.count()).select_from(METRIC_CHUNKS).where(
+            METRIC_CHUNKS.c.job_id == job_id, METRIC_CHUNKS.c.name == name))
+
+
+def test_the_packed_series_holds_every_append_and_drops_what_a_resume_supersedes(db):
+    """One event per write (as a slow job flushes), then large writes, then a resume that supersedes
+    points across chunk boundaries: the series is always the non-superseded metric events' values, in
+    few rows. Values that are no finite number (a bool, a string) are no points."""
+    job = add_job(db, owner="alice")
+    expected: list[tuple[int, int, float]] = []  # (seq, timestep, value) of every ``return``
+    for i in range(1, 1201):  # one metric event per transaction
+        with db.write() as session:
+            seq = append_events(session, job.id, [NewEvent(
+                "metric", {"values": {"return": i / 8, "length": 2, "solved": True, "note": "x"}},
+                kind="episode", timestep=i, episode=i)])
+        expected.append((seq, i, i / 8))
+    assert _chunk_rows(db, job.id, "return") == 3  # merged into the tail chunk up to 512 points
+    assert _chunk_rows(db, job.id, "solved") == 0 and _chunk_rows(db, job.id, "note") == 0
+    with db.write() as session:  # large writes: chunks of 8,192 points
+        for start in range(1201, 21_201, 10_000):
+            last = append_events(session, job.id, [
+                NewEvent("log", {"level": "info", "message": "between"}),
+                *(NewEvent("metric", {"values": {"return": float(i % 13)}}, kind="episode", timestep=i, episode=i)
+                  for i in range(start, start + 10_000))])
+            expected += [(last - 10_000 + 1 + k, start + k, float((start + k) % 13)) for k in range(10_000)]
+
+    def check() -> None:
+        series = read_series(db, job.id, "episode", "return", 10**9)  # every point, not bucketed
+        assert series.points == len(expected)
+        assert series.timestep == [t for _, t, _ in expected] and series.value == [v for _, _, v in expected]
+
+    check()
+    cut = expected[15_000][0]  # inside the second large write's first chunk
+    with db.write() as session:
+        marked = supersede_metrics_after(session, job.id, cut)
+    assert marked == sum(1 for s, _, _ in expected if s > cut)
+    expected = [p for p in expected if p[0] <= cut]
+    check()
+    with db.write() as session:  # the resumed attempt writes on
+        seq = append_events(session, job.id, [NewEvent("metric", {"values": {"return": -1.0}}, kind="episode",
+                                                       timestep=99_999, episode=99_999)])
+    expected.append((seq, 99_999, -1.0))
+    check()
+    with db.write() as session:
+        supersede_metrics_after(session, job.id, 0)  # everything: no chunk left
+    assert _chunk_rows(db, job.id, "return") == 0 and _chunk_rows(db, job.id, "length") == 0

@@ -29,9 +29,9 @@ from .factories import add_job
 
 def test_schema_comes_from_alembic_at_head(db):
     tables = set(inspect(db.engine).get_table_names())
-    assert {"jobs", "events", "checkpoints", "api_keys", "executors", "alembic_version"} <= tables
+    assert {"jobs", "events", "metric_chunks", "checkpoints", "api_keys", "executors", "alembic_version"} <= tables
     with db.read() as session:
-        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0010"
+        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0011"
     indexes = {index["name"] for index in inspect(db.engine).get_indexes("events")}
     assert {"ix_events_job_type_seq", "ix_events_job_type_kind_seq"} <= indexes
 
@@ -274,6 +274,67 @@ def test_migration_0004_moves_a_stored_job_into_one_spec_and_its_checkpoint_byte
             {"size": 4}, {"gamma": 0.9}, 60.0, 9.0)
         assert (spec.eval.every_timesteps, spec.checkpoint.every_seconds, spec.checkpoint.keep_last) == (5000, 30.0, 3)
         assert read_verified(checkpoint_store(new), "ckpt_old", hashlib.sha256(b"hello").hexdigest()) == b"hello"
+    finally:
+        new.dispose()
+
+
+def test_migration_0011_builds_the_packed_series_of_the_metrics_stored_before_it(unmigrated_database_url):
+    """A database at 0010 with metric events (several pages of them, superseded ones, other kinds and
+    non-numeric values among them) upgrades to chunks whose series are those events' values."""
+    from alembic import command
+    from sqlalchemy import insert
+
+    from rltrain_service.db.migrate import alembic_config, upgrade_to_head
+    from rltrain_service.db.models import EVENTS, METRIC_CHUNKS, utcnow
+    from rltrain_service.jobs.resolve import resolve_job
+    from rltrain_service.jobs.series import read_series
+    from rltrain_service.jobs.store import new_job_row
+    from rltrain_service.settings import Settings
+    from rltrain_service.spec import JobCreate
+
+    from .factories import gridworld_spec
+
+    url = unmigrated_database_url
+    command.upgrade(alembic_config(url), "0010")
+    old = Database(url)
+    spec = resolve_job(JobCreate.model_validate(gridworld_spec()), Settings())
+    expected: dict[str, list[tuple[int, float]]] = {"a": [], "b": []}
+    with old.write() as session:
+        jobs = [new_job_row(spec, owner="alice"), new_job_row(spec, owner="alice")]
+        session.add_all(jobs)
+        session.flush()
+        rows = []
+        for seq in range(1, 25_001):  # two pages of events (20,000 each), three chunks (8,192 points each)
+            superseded = 15_000 < seq <= 16_000
+            rows.append({"job_id": jobs[0].id, "seq": seq, "type": "metric", "kind": "episode", "timestep": seq * 3,
+                         "episode": seq, "time": utcnow(), "superseded": superseded,
+                         "data": {"values": {"return": seq / 4, "flag": True}}})
+            if not superseded:
+                expected["a"].append((seq * 3, seq / 4))
+        rows.append({"job_id": jobs[0].id, "seq": 25_001, "type": "metric", "kind": "eval", "timestep": 1,
+                     "episode": 1, "time": utcnow(), "superseded": False, "data": {"values": {"return": 99.0}}})
+        rows.append({"job_id": jobs[0].id, "seq": 25_002, "type": "status", "kind": None, "timestep": None,
+                     "episode": None, "time": utcnow(), "superseded": False, "data": {"status": "running"}})
+        for seq in range(1, 301):
+            rows.append({"job_id": jobs[1].id, "seq": seq, "type": "metric", "kind": "episode", "timestep": seq,
+                         "episode": seq, "time": utcnow(), "superseded": False, "data": {"values": {"return": -seq}}})
+            expected["b"].append((seq, float(-seq)))
+        session.execute(insert(EVENTS), rows)
+        ids = {"a": jobs[0].id, "b": jobs[1].id}
+    old.dispose()
+    upgrade_to_head(url)
+    new = Database(url)
+    try:
+        for key, job_id in ids.items():
+            series = read_series(new, job_id, "episode", "return", 10**9)
+            assert list(zip(series.timestep, series.value, strict=True)) == expected[key]
+        assert read_series(new, ids["a"], "eval", "return", 100).value == [99.0]
+        assert read_series(new, ids["a"], "episode", "flag", 100).points == 0
+        with new.read() as session:
+            sizes = session.execute(select(METRIC_CHUNKS.c.points).where(
+                METRIC_CHUNKS.c.job_id == ids["a"], METRIC_CHUNKS.c.kind == "episode")
+                .order_by(METRIC_CHUNKS.c.first_seq)).scalars().all()
+        assert sizes == [8192, 8192, 24_000 - 2 * 8192]
     finally:
         new.dispose()
 

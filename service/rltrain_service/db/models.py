@@ -1,4 +1,5 @@
-"""SQLAlchemy models: jobs, their event log (status changes, metrics, checkpoints, logs) and checkpoints.
+"""SQLAlchemy models: jobs, their event log (status changes, metrics, checkpoints, logs), the metrics'
+series as packed arrays, and checkpoints.
 
 Checkpoint bytes live in the database too (``checkpoint_blobs``, behind the checkpoint store), so one
 SQLite file holds the whole state.
@@ -219,6 +220,25 @@ class Event(Base):
     )
 
 
+class MetricChunk(Base):
+    """Consecutive points of one metric of one kind of a job's metric events, as packed arrays: what
+    GET /series reads (jobs/metric_chunks.py). Derived from the events (written in the same transaction,
+    superseded points removed with their events' mark), so a chart of 200k points reads a few hundred
+    rows, not 200k rows and their JSON."""
+
+    __tablename__ = "metric_chunks"
+
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16), primary_key=True)
+    name: Mapped[str] = mapped_column(Text, primary_key=True)
+    first_seq: Mapped[int] = mapped_column(BigInteger, primary_key=True)
+    last_seq: Mapped[int] = mapped_column(BigInteger)
+    points: Mapped[int] = mapped_column(Integer)
+    seqs: Mapped[bytes] = mapped_column(LargeBinary)  # little-endian int64 each
+    timesteps: Mapped[bytes] = mapped_column(LargeBinary)  # little-endian int64 each
+    metric_values: Mapped[bytes] = mapped_column(LargeBinary)  # little-endian float64 each
+
+
 class Checkpoint(Base):
     __tablename__ = "checkpoints"
 
@@ -288,3 +308,4 @@ JOBS = cast(Table, Job.__table__)
 EVENTS = cast(Table, Event.__table__)
 CHECKPOINTS = cast(Table, Checkpoint.__table__)
 CHECKPOINT_BLOBS = cast(Table, CheckpointBlob.__table__)
+METRIC_CHUNKS = cast(Table, MetricChunk.__table__)

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import APPENDED_EVENTS
 from rltrain_service.db.models import EVENTS, Event, Job, utcnow
+from rltrain_service.jobs import metric_chunks
 
 
 @dataclass(frozen=True)
@@ -37,13 +38,29 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
     now = utcnow()
     # One executemany of plain rows: the ORM's unit of work would cost ~10x more per event, and workers
     # write events from the training thread.
-    session.execute(insert(EVENTS), [
-        {"job_id": job_id, "seq": first + i, "type": e.type, "kind": e.kind, "timestep": e.timestep,
-         "episode": e.episode, "time": e.time or now, "data": to_jsonable_python(e.data)}
-        for i, e in enumerate(events)
-    ])
+    rows = [{"job_id": job_id, "seq": first + i, "type": e.type, "kind": e.kind, "timestep": e.timestep,
+             "episode": e.episode, "time": e.time or now, "data": to_jsonable_python(e.data)}
+            for i, e in enumerate(events)]
+    session.execute(insert(EVENTS), rows)
+    # The charts' copy of the metrics, in the same transaction (jobs/metric_chunks.py).
+    metric_chunks.append(session, job_id, metric_chunks.group_points(
+        (row["seq"], row["kind"], row["timestep"], row["data"].get("values", {}))
+        for row in rows if row["type"] == "metric"))
     session.info.setdefault(APPENDED_EVENTS, {})[job_id] = last  # for Database.on_commit
     return last
+
+
+def supersede_metrics_after(session: Session, job_id: str, seq: int) -> int:
+    """Mark the job's metrics after ``seq`` superseded (what an earlier attempt wrote past the checkpoint
+    the job resumes from) and take them out of its charts' series; return how many were marked."""
+    marked = session.execute(
+        update(EVENTS)
+        .where(EVENTS.c.job_id == job_id, EVENTS.c.type == "metric", EVENTS.c.seq > seq,
+               EVENTS.c.superseded.is_(False))
+        .values(superseded=True)
+    ).rowcount  # type: ignore[attr-defined]
+    metric_chunks.supersede_after(session, job_id, seq)
+    return int(marked)
 
 
 def metric_public(event: Event) -> dict[str, Any]:

@@ -18,10 +18,10 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import CHECKPOINTS, EVENTS, JOBS, Checkpoint, Event, Group, Job, utcnow
+from rltrain_service.db.models import CHECKPOINTS, JOBS, Checkpoint, Group, Job, utcnow
 from rltrain_service.jobs.capacity import NOW, Fit, Verdict
 from rltrain_service.jobs.checkpoint_store import CheckpointStore
-from rltrain_service.jobs.events import NewEvent, append_events
+from rltrain_service.jobs.events import NewEvent, append_events, supersede_metrics_after
 from rltrain_service.jobs.status import JobStatus, change_status
 from rltrain_service.jobs.views import checkpoint_public
 
@@ -372,11 +372,7 @@ def record_resume(db: Database, claim: Claim, seq: int, message: str, last_resum
     metrics were marked."""
     with db.write() as session:
         _check_held(session, claim)
-        marked = session.execute(
-            update(EVENTS)
-            .where(Event.job_id == claim.job_id, Event.type == "metric", Event.seq > seq, Event.superseded.is_(False))
-            .values(superseded=True)
-        ).rowcount  # type: ignore[attr-defined]
+        marked = supersede_metrics_after(session, claim.job_id, seq)
         session.execute(_update_held(claim).values(last_resume=last_resume))
         append_events(session, claim.job_id, [NewEvent("log", {
             "level": level, "message": message, "superseded_after_seq": seq, "superseded_metrics": marked})])

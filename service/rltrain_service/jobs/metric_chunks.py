@@ -1,0 +1,141 @@
+"""Each metric of a job's metric events, kept as packed arrays beside the events: what charts read.
+
+A 200k-episode job's ``return`` is 200k event rows, and reading them back (each row's JSON, then a
+Python tuple per point) took GET /series 0.23 s here before it could bucket them. The same points as
+``metric_chunks`` rows, each holding the seqs, timesteps and values of many consecutive points as
+little-endian int64 / int64 / float64 arrays, read back in a few hundred rows and
+``numpy.frombuffer`` (docs/benchmarks.md, thirteenth session).
+
+They are derived data, like an index, and change only with the events, in the same transaction:
+
+- ``append`` (called by ``events.append_events``) adds the numeric values of new metric events that
+  have a kind and a timestep: into the series' last chunk while that holds fewer than
+  ``MERGE_BELOW`` points (so a job that writes its metrics one event at a time still reads back in
+  few rows), else as new chunks of at most ``CHUNK_POINTS``;
+- ``supersede_after`` (called where a resumed attempt marks what an earlier one wrote past its
+  checkpoint superseded: ``queue.record_resume``) drops those points;
+- ``read`` gives one series, in seq order.
+
+A series holds exactly the job's non-superseded metric events of its kind that carry the metric as a
+number (``tests/test_series.py`` holds it equal to the events, on SQLite and PostgreSQL); migration
+0011 built the chunks of the events stored before it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, insert, select, update
+from sqlalchemy.orm import Session
+
+from rltrain_service.db.models import METRIC_CHUNKS
+
+#: The most points one chunk row holds (3 x 8 bytes each: 196 KiB of arrays at most).
+CHUNK_POINTS = 8192
+#: A series' last chunk with fewer points than this takes the next ones in (rewritten), so small appends
+#: do not leave one row per point.
+MERGE_BELOW = 512
+
+_SEQ = np.dtype("<i8")
+_TIMESTEP = np.dtype("<i8")
+_VALUE = np.dtype("<f8")
+
+Point = tuple[int, int, float]  # (seq, timestep, value)
+
+
+def points_of(seq: int, kind: str | None, timestep: int | None, values: dict[str, Any]
+              ) -> Iterable[tuple[tuple[str, str], Point]]:
+    """The chart points one metric event carries: ((kind, name), (seq, timestep, value)) for each finite
+    number among its values (booleans and anything else are no points), none without a kind or timestep."""
+    if kind is None or timestep is None:
+        return
+    for name, value in values.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            yield (kind, name), (seq, int(timestep), float(value))
+
+
+def append(session: Session, job_id: str, points: dict[tuple[str, str], list[Point]]) -> None:
+    """Add each series' new points (in seq order, after every point it holds) to the job's chunks."""
+    columns = METRIC_CHUNKS.c
+    for (kind, name), new in points.items():
+        if not new:
+            continue
+        series = (columns.job_id == job_id, columns.kind == kind, columns.name == name)
+        seqs, timesteps, values = (np.asarray(part, dtype=dtype) for part, dtype in
+                                   zip(zip(*new, strict=True), (_SEQ, _TIMESTEP, _VALUE), strict=True))
+        tail = session.execute(select(columns.first_seq, columns.points).where(*series)
+                               .order_by(columns.first_seq.desc()).limit(1)).first()
+        if tail is not None and tail.points < MERGE_BELOW:  # a short tail takes what fits: its bytes, then ours
+            take = min(CHUNK_POINTS - tail.points, len(seqs))
+            at_tail = (*series, columns.first_seq == tail.first_seq)
+            held = session.execute(select(columns.seqs, columns.timesteps, columns.metric_values)
+                                   .where(*at_tail)).one()
+            session.execute(update(METRIC_CHUNKS).where(*at_tail).values(
+                last_seq=int(seqs[take - 1]), points=tail.points + take,
+                seqs=held.seqs + seqs[:take].tobytes(), timesteps=held.timesteps + timesteps[:take].tobytes(),
+                metric_values=held.metric_values + values[:take].tobytes()))
+            seqs, timesteps, values = seqs[take:], timesteps[take:], values[take:]
+        if len(seqs):
+            session.execute(insert(METRIC_CHUNKS), [
+                {"job_id": job_id, "kind": kind, "name": name, **_row(seqs[i:i + CHUNK_POINTS],
+                                                                      timesteps[i:i + CHUNK_POINTS],
+                                                                      values[i:i + CHUNK_POINTS])}
+                for i in range(0, len(seqs), CHUNK_POINTS)])
+
+
+def supersede_after(session: Session, job_id: str, seq: int) -> None:
+    """Drop the job's points after ``seq`` (their metric events were marked superseded)."""
+    columns = METRIC_CHUNKS.c
+    session.execute(delete(METRIC_CHUNKS).where(columns.job_id == job_id, columns.first_seq > seq))
+    cut = session.execute(
+        select(columns.kind, columns.name, columns.first_seq, columns.seqs, columns.timesteps, columns.metric_values)
+        .where(columns.job_id == job_id, columns.last_seq > seq)
+    ).all()
+    for row in cut:  # each holds a point at or before ``seq`` (the others went above)
+        seqs, timesteps, values = _decode(row.seqs, row.timesteps, row.metric_values)
+        keep = seqs <= seq
+        session.execute(update(METRIC_CHUNKS).where(
+            columns.job_id == job_id, columns.kind == row.kind, columns.name == row.name,
+            columns.first_seq == row.first_seq).values(**_row(seqs[keep], timesteps[keep], values[keep])))
+
+
+def read(session: Session, job_id: str, kind: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """One series' timesteps (int64) and values (float64), in seq order."""
+    columns = METRIC_CHUNKS.c
+    rows = session.execute(
+        select(columns.seqs, columns.timesteps, columns.metric_values)
+        .where(columns.job_id == job_id, columns.kind == kind, columns.name == name)
+        .order_by(columns.first_seq)
+    ).all()
+    if not rows:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
+    parts = [_decode(*row) for row in rows]
+    return (np.concatenate([t for _, t, _ in parts]).astype(np.int64, copy=False),
+            np.concatenate([v for _, _, v in parts]).astype(np.float64, copy=False))
+
+
+def _row(seqs: np.ndarray, timesteps: np.ndarray, values: np.ndarray) -> dict[str, Any]:
+    """The columns of a chunk holding these points (at least one)."""
+    return {"first_seq": int(seqs[0]), "last_seq": int(seqs[-1]), "points": len(seqs),
+            "seqs": seqs.astype(_SEQ, copy=False).tobytes(),
+            "timesteps": timesteps.astype(_TIMESTEP, copy=False).tobytes(),
+            "metric_values": values.astype(_VALUE, copy=False).tobytes()}
+
+
+def _decode(seqs: bytes, timesteps: bytes, metric_values: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return (np.frombuffer(seqs, dtype=_SEQ), np.frombuffer(timesteps, dtype=_TIMESTEP),
+            np.frombuffer(metric_values, dtype=_VALUE))
+
+
+def group_points(events: Iterable[tuple[int, str | None, int | None, dict[str, Any]]]
+                 ) -> dict[tuple[str, str], list[Point]]:
+    """``points_of`` each (seq, kind, timestep, values) metric event, by series, in the events' order."""
+    grouped: dict[tuple[str, str], list[Point]] = defaultdict(list)
+    for seq, kind, timestep, values in events:
+        for key, point in points_of(seq, kind, timestep, values):
+            grouped[key].append(point)
+    return grouped
