@@ -35,6 +35,17 @@ def test_mlp_backward_matches_autograd(activation, hidden):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("shape", [(1,), (11, 7), (4, 256, 32), (3, 5, 33)])
+def test_relus_backward_kernel_equals_the_written_formula(shape):
+    """``threshold_backward`` (the fast path) gives ``grad * (h > 0)`` (the readable reference) exactly,
+    zeros included, where h is a ReLU's output (exact zeros among its values)."""
+    torch.manual_seed(len(shape))
+    grad, h = torch.randn(shape), torch.relu(torch.randn(shape))
+    h.view(-1)[0] = 0.0
+    got = backprop._activation_backward(grad, h, "relu")
+    assert torch.equal(got, grad * (h > 0)) and bool((got[h == 0] == 0).all())
+
+
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
 @pytest.mark.parametrize("options", [
     {},

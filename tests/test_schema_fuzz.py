@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import atexit
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck
 from hypothesis import settings as hypothesis_settings
+from hypothesis.internal import lambda_sources
 from schemathesis.config import SchemathesisConfig
 from sqlalchemy import text
 
@@ -23,6 +25,22 @@ from rltrain_service.auth import create_key
 from rltrain_service.db.engine import Database
 from rltrain_service.db.migrate import upgrade_to_head
 from rltrain_service.settings import Settings
+
+if sys.version_info[:2] == (3, 11):
+    # CPython 3.11's ast.parse raises "SystemError: AST constructor recursion depth mismatch" now and then
+    # (python/cpython#106905; on 3.11.7 here about one collection of the suite in five, whatever the
+    # hash seed), and hypothesis parses a module's source to describe a lambda in a strategy's repr,
+    # which schemathesis builds while pytest collects this file: a fresh clone's CI run failed so. The
+    # description is only text in a repr; a failed one reads as hypothesis's own "<unknown>".
+    _describe_lambda = lambda_sources.lambda_description
+
+    def _described_or_unknown(f):  # type: ignore[no-untyped-def]
+        try:
+            return _describe_lambda(f)
+        except SystemError:
+            return "lambda: <unknown>"
+
+    lambda_sources.lambda_description = _described_or_unknown
 
 EXAMPLES = 15
 

@@ -40,6 +40,17 @@ def forward(layers: Layers, x: torch.Tensor, activation: str) -> tuple[torch.Ten
     return h, inputs
 
 
+def _activation_backward(grad: torch.Tensor, h: torch.Tensor, activation: str) -> torch.Tensor:
+    """``grad`` through the activation whose output was ``h``: ``grad * (1 - h * h)`` for tanh,
+    ``grad * (h > 0)`` for ReLU. ReLU's is ``threshold_backward``, the kernel autograd uses: one op
+    instead of a comparison and a product, and the same numbers (zeros unsigned), 2-7x faster here
+    (docs/benchmarks.md, thirteenth session). Tanh's keeps the written form: ``tanh_backward`` rounds
+    differently in the last bit, which would change every tanh network's training."""
+    if activation == "tanh":
+        return grad * (1.0 - h * h)
+    return torch.ops.aten.threshold_backward(grad, h, 0)
+
+
 def backward(layers: Layers, inputs: list[torch.Tensor], grad_output: torch.Tensor, activation: str) -> None:
     """Set ``.grad`` of every weight and bias from d(loss)/d(output) of a ``forward`` pass.
 
@@ -55,7 +66,7 @@ def backward(layers: Layers, inputs: list[torch.Tensor], grad_output: torch.Tens
         bias.grad = grad.sum(0)
         if i:
             grad = grad.mm(weight)
-            grad = grad * (1.0 - x * x) if activation == "tanh" else grad * (x > 0)
+            grad = _activation_backward(grad, x, activation)
 
 
 def forward_packed(layers: Layers, x: torch.Tensor, activation: str,
@@ -94,6 +105,6 @@ def backward_packed(layers: Layers, inputs: list[torch.Tensor], grad_output: tor
         grads += [grad.sum(1), grad.transpose(1, 2).bmm(x)]
         if i:
             grad = grad.bmm(weight)
-            grad = grad * (1.0 - x * x) if activation == "tanh" else grad * (x > 0)
+            grad = _activation_backward(grad, x, activation)
     grads.reverse()
     return grads
