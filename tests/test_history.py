@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 from sqlalchemy import select
 from starlette.websockets import WebSocketDisconnect
@@ -13,6 +14,7 @@ from starlette.websockets import WebSocketDisconnect
 from rltrain_service.db.models import Event, Job
 from rltrain_service.jobs.checkpoint_store import checkpoint_store
 from rltrain_service.jobs.queue import claim_next_job, requeue_expired_leases
+from rltrain_service.jobs.series import downsample
 from rltrain_service.worker.attempt import run_attempt
 from rltrain_service.worker.runner import Worker
 from tests.factories import gridworld_spec
@@ -131,6 +133,14 @@ def test_a_resumed_jobs_history_reads_as_one_run(api, db, settings):
         assert steps == sorted(steps), f"{kind} timesteps run backwards"
     episodes = [m["episode"] for m in default if m["kind"] == "episode"]
     assert episodes == list(range(1, 20_001))  # one run: every episode once
+    # The charts' series (metric_chunks, written with the events) left out what the resume superseded.
+    for kind, metric in (("episode", "return"), ("eval", "eval_return_mean")):
+        points = [m for m in default if m["kind"] == kind and metric in m["values"]]
+        want = downsample(np.array([m["timestep"] for m in points]),
+                          np.array([float(m["values"][metric]) for m in points]), 2000)
+        body = api.get(f"{API}/jobs/{job_id}/series", params={"kind": kind, "metric": metric}).json()
+        assert body["points"] == len(points) and body["timestep"] == want.timestep
+        assert body["min"] == want.min and body["max"] == want.max
     with api.websocket_connect(f"{API}/jobs/{job_id}/events?after=0") as ws:
         replay = []
         while not replay or replay[-1]["type"] != "status" or replay[-1]["data"]["status"] != "succeeded":
