@@ -305,6 +305,32 @@ def test_a_job_that_waits_for_room_says_why_on_its_page_and_in_the_list(page, ht
         http.post(f"/jobs/{job_id}/cancel")
 
 
+def test_leaving_a_job_page_while_its_socket_connects_is_no_error(page, http, server):
+    """Leaving a live job's page at once (its events socket still connecting) closes that socket without
+    an error: Firefox reports a socket closed while it connects as a connection it could not establish."""
+    signed_in(page)
+    db = Database(server.database_url)
+    try:  # a job that stays queued, so its page follows it live
+        job_id = add_job(db, owner="operator", resources={"num_cpus": 64}).id
+    finally:
+        db.dispose()
+    try:
+        # The tightest case, in the page: a socket closed right after it was opened, still connecting.
+        page.evaluate("""async (jobId) => {
+            const api = await import('/static/api.js');
+            for (let i = 0; i < 5; i++) api.followEvents(jobId, 0, () => {}, () => {})();
+            await new Promise((resolve) => setTimeout(resolve, 500));
+        }""", job_id)
+        for pause in (0.0, 0.01, 0.05):  # and through the page, as a user leaving at once would
+            page.goto(f"/#/jobs/{job_id}")
+            page.wait_for_selector("#job-status[data-status='queued']")
+            time.sleep(pause)
+            page.goto("/#/jobs")
+            page.wait_for_selector("#jobs")
+    finally:
+        http.post(f"/jobs/{job_id}/cancel")
+
+
 def _all_events(http, job_id: str, type_: str):
     after = 0
     while after is not None:

@@ -1,23 +1,22 @@
 """How a group looks from outside: its jobs' status counts, and on request its curves and final table.
 
-The curves and the final table are computed from the seeds' stored metrics (superseded ones left out,
-so a resumed seed counts as one run) on every read; nothing derived is stored.
+The curves and the final table are computed from the seeds' stored metrics (their packed series,
+``metric_chunks``, superseded points left out, so a resumed seed counts as one run) on every read; the
+statistics themselves are not stored.
 """
 
 from __future__ import annotations
 
-from collections import defaultdict
 from dataclasses import asdict
 from typing import Any
 
-from sqlalchemy import select
-
 from rltrain_service.db.engine import Database
-from rltrain_service.db.models import Event, Group, Job
+from rltrain_service.db.models import Group, Job
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.groups import aggregate
 from rltrain_service.groups.aggregate import Series, Summary
 from rltrain_service.groups.store import state, status_counts
+from rltrain_service.jobs import metric_chunks
 
 EVAL_RETURN = "eval_return_mean"
 
@@ -49,20 +48,16 @@ def group_public(group: Group, jobs: list[Job]) -> dict[str, Any]:
 
 
 def metric_series(db: Database, jobs: list[Job], kind: str, names: list[str]) -> dict[str, dict[str, Series]]:
-    """Per metric name, each job's series of that metric (jobs without a value of it are left out)."""
-    points: dict[str, dict[str, list[tuple[int, float]]]] = {name: defaultdict(list) for name in names}
-    query = (select(Event.job_id, Event.timestep, Event.data)
-             .where(Event.job_id.in_([job.id for job in jobs]), Event.type == "metric", Event.kind == kind,
-                    Event.superseded.is_(False))
-             .order_by(Event.job_id, Event.seq))
+    """Per metric name, each job's series of that metric (jobs without a value of it are left out), from
+    the metrics' packed copy (``jobs/metric_chunks.py``: superseded points are not in it)."""
+    series: dict[str, dict[str, Series]] = {name: {} for name in names}
     with db.read() as session:
-        for job_id, timestep, data in session.execute(query):
-            values = data.get("values", {})
-            for name in names:
-                value = values.get(name)
-                if isinstance(value, int | float):
-                    points[name][job_id].append((timestep or 0, float(value)))
-    return {name: {job_id: Series.of(pairs) for job_id, pairs in by_job.items()} for name, by_job in points.items()}
+        for name in names:
+            for job in jobs:
+                timesteps, values = metric_chunks.read(session, job.id, kind, name)
+                if len(values):
+                    series[name][job.id] = Series.of(list(zip(timesteps.tolist(), values.tolist(), strict=True)))
+    return series
 
 
 def with_statistics(db: Database, group: Group, jobs: list[Job], *, metrics: list[str], kind: str, points: int,

@@ -72,12 +72,18 @@ export async function download(path, filename) {
   setTimeout(() => URL.revokeObjectURL(link.href), 10_000);
 }
 
-// Follow a job's events after `after`; `onEvent` gets each parsed event. Returns a close function.
+// Follow a job's events after `after`; `onEvent` gets each parsed event. Returns a close function: after
+// it, no event reaches `onEvent`. A socket still connecting is closed once it has opened, because Firefox
+// reports one closed while it connects as an error (a connection it "can't establish").
 export function followEvents(jobId, after, onEvent, onClose) {
   const scheme = location.protocol === "https:" ? "wss:" : "ws:";
   const protocols = key() ? ["rltrain.bearer", key()] : [];
   const socket = new WebSocket(`${scheme}//${location.host}${API}/jobs/${jobId}/events?after=${after}`, protocols);
   socket.onmessage = (message) => onEvent(JSON.parse(message.data));
   socket.onclose = (event) => onClose && onClose(event);
-  return () => socket.close();
+  return () => {
+    socket.onmessage = null;
+    if (socket.readyState === WebSocket.CONNECTING) socket.onopen = () => socket.close();
+    else socket.close();
+  };
 }
