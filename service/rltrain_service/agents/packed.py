@@ -273,11 +273,11 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: tor
         # Padding repeats a seed's first sample (masked out): real numbers, so 0 * padding stays 0.
         padded = torch.stack([torch.cat([o, o[:1].expand(width - o.numel())]) if o.numel() else
                               o.new_zeros(width) for o in orders])
-        present = torch.stack([torch.arange(width) < o.numel() for o in orders]).float()
-        whose = (present * running.unsqueeze(1)).bool()  # a minibatch's samples that count
+        # The samples that count: a seed's own (not padding), while its epochs go on.
+        whose = torch.stack([torch.arange(width) < o.numel() for o in orders]) & running.unsqueeze(1)
         epoch: MinibatchTerms | None = None
         for k in range(batches):
-            mb, mask = padded[:, k * B:(k + 1) * B], present[:, k * B:(k + 1) * B] * running.unsqueeze(1)
+            mb, mask = padded[:, k * B:(k + 1) * B], whose[:, k * B:(k + 1) * B].float()
             active = mask.any(1)
             if not bool(active.any()):
                 continue

@@ -47,23 +47,10 @@ _VALUE = np.dtype("<f8")
 Point = tuple[int, int, float]  # (seq, timestep, value)
 
 
-def points_of(seq: int, kind: str | None, timestep: int | None, values: dict[str, Any]
-              ) -> Iterable[tuple[tuple[str, str], Point]]:
-    """The chart points one metric event carries: ((kind, name), (seq, timestep, value)) for each finite
-    number among its values (booleans and anything else are no points), none without a kind or timestep."""
-    if kind is None or timestep is None:
-        return
-    for name, value in values.items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-            yield (kind, name), (seq, int(timestep), float(value))
-
-
 def append(session: Session, job_id: str, points: dict[tuple[str, str], list[Point]]) -> None:
     """Add each series' new points (in seq order, after every point it holds) to the job's chunks."""
     columns = METRIC_CHUNKS.c
     for (kind, name), new in points.items():
-        if not new:
-            continue
         series = (columns.job_id == job_id, columns.kind == kind, columns.name == name)
         seqs, timesteps, values = (np.asarray(part, dtype=dtype) for part, dtype in
                                    zip(zip(*new, strict=True), (_SEQ, _TIMESTEP, _VALUE), strict=True))
@@ -107,15 +94,14 @@ def read(session: Session, job_id: str, kind: str, name: str) -> tuple[np.ndarra
     """One series' timesteps (int64) and values (float64), in seq order."""
     columns = METRIC_CHUNKS.c
     rows = session.execute(
-        select(columns.seqs, columns.timesteps, columns.metric_values)
+        select(columns.timesteps, columns.metric_values)
         .where(columns.job_id == job_id, columns.kind == kind, columns.name == name)
         .order_by(columns.first_seq)
     ).all()
-    if not rows:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
-    parts = [_decode(*row) for row in rows]
-    return (np.concatenate([t for _, t, _ in parts]).astype(np.int64, copy=False),
-            np.concatenate([v for _, _, v in parts]).astype(np.float64, copy=False))
+    timesteps = [np.frombuffer(row.timesteps, dtype=_TIMESTEP) for row in rows]
+    values = [np.frombuffer(row.metric_values, dtype=_VALUE) for row in rows]
+    return (np.concatenate([np.zeros(0, dtype=_TIMESTEP), *timesteps]).astype(np.int64, copy=False),
+            np.concatenate([np.zeros(0, dtype=_VALUE), *values]).astype(np.float64, copy=False))
 
 
 def _row(seqs: np.ndarray, timesteps: np.ndarray, values: np.ndarray) -> dict[str, Any]:
@@ -133,9 +119,14 @@ def _decode(seqs: bytes, timesteps: bytes, metric_values: bytes) -> tuple[np.nda
 
 def group_points(events: Iterable[tuple[int, str | None, int | None, dict[str, Any]]]
                  ) -> dict[tuple[str, str], list[Point]]:
-    """``points_of`` each (seq, kind, timestep, values) metric event, by series, in the events' order."""
+    """The chart points of (seq, kind, timestep, values) metric events, by (kind, name) series, in the
+    events' order: each finite number among an event's values (booleans and anything else are no points);
+    none of an event without a kind or a timestep."""
     grouped: dict[tuple[str, str], list[Point]] = defaultdict(list)
     for seq, kind, timestep, values in events:
-        for key, point in points_of(seq, kind, timestep, values):
-            grouped[key].append(point)
+        if kind is None or timestep is None:
+            continue
+        for name, value in values.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+                grouped[(kind, name)].append((seq, int(timestep), float(value)))
     return grouped
