@@ -143,3 +143,30 @@ def test_active_job_and_resource_limits(tmp_path, database_url, db):
         assert evals.status_code == 422 and "eval.episodes" in evals.json()["error"]["message"]
         small = gridworld_spec(eval={"every_timesteps": 100, "episodes": 2})
         assert [dave.post(f"{API}/jobs", json=small).status_code for _ in range(3)] == [201, 201, 429]
+
+
+def test_concurrent_submissions_never_pass_the_active_job_limit(db, settings):
+    """The count and the insert are one transaction: 16 submissions racing for 3 free places give exactly
+    3 jobs (the count used to be read before the write, so racing submissions all saw room)."""
+    from rltrain_service.errors import RateLimited
+    from rltrain_service.jobs import store
+    from rltrain_service.jobs.resolve import resolve_job
+    from rltrain_service.spec import JobCreate
+
+    request = JobCreate.model_validate(gridworld_spec())
+    resolved = resolve_job(request, settings)
+    start = threading.Barrier(16)
+
+    def submit(_: int) -> str:
+        start.wait()
+        try:
+            store.create_job(db, request, resolved, owner="erin", max_active=3)
+            return "created"
+        except RateLimited:
+            return "limited"
+
+    with ThreadPoolExecutor(16) as pool:
+        outcomes = list(pool.map(submit, range(16)))
+    assert outcomes.count("created") == 3 and outcomes.count("limited") == 13
+    with db.read() as session:
+        assert store.active_jobs(session, "erin") == 3

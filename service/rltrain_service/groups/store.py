@@ -35,7 +35,6 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
         existing = find_idempotent(db, owner, idempotency_key, request)
         if existing is not None:
             return existing, group_jobs(db, existing.id), False
-    job_store.check_active_limit(db, owner, len(specs), max_active)
     shared = specs[0].model_dump(mode="json")
     shared.pop("seed")
     group = Group(id=job_store.new_id("grp"), owner=owner, name=request.job.name, created_at=utcnow(), spec=shared,
@@ -44,6 +43,7 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
     jobs = [job_store.new_job_row(spec, owner=owner) for spec in specs]
     try:
         with db.write() as session:
+            job_store.check_active_limit(session, owner, len(specs), max_active)
             session.add(group)
             session.flush()
             for job in jobs:

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
-from sqlalchemy import Select, cast, exists, func, select
+from sqlalchemy import Select, cast, exists, func, select, text
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -57,10 +57,9 @@ def find_idempotent(db: Database, owner: str, key: str, spec: JobCreate) -> Job 
     return find_idempotent_row(db, Job, owner, key, spec)
 
 
-def active_jobs(db: Database, owner: str) -> int:
-    with db.read() as session:
-        return session.scalar(select(func.count()).select_from(Job).where(
-            Job.owner == owner, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED]))) or 0
+def active_jobs(session: Session, owner: str) -> int:
+    return session.scalar(select(func.count()).select_from(Job).where(
+        Job.owner == owner, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED]))) or 0
 
 
 def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None,
@@ -75,11 +74,16 @@ def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None
     )
 
 
-def check_active_limit(db: Database, owner: str, adding: int, max_active: int | None) -> None:
-    """429 when ``adding`` more jobs would take ``owner`` past ``max_active`` queued, running or paused ones."""
+def check_active_limit(session: Session, owner: str, adding: int, max_active: int | None) -> None:
+    """429 when ``adding`` more jobs would take ``owner`` past ``max_active`` queued, running or paused ones.
+    Called in the write transaction that adds them, so no other submission can pass the same count meanwhile
+    (SQLite has one writer; PostgreSQL takes a per-owner lock), and a submission is one transaction, not two."""
     if max_active is None:
         return
-    active = active_jobs(db, owner)
+    if session.get_bind().dialect.name == "postgresql":
+        # Read committed would let two transactions count before either inserts: they take turns per owner.
+        session.execute(text("SELECT pg_advisory_xact_lock(hashtext(:key))"), {"key": f"rltrain.active_jobs:{owner}"})
+    active = active_jobs(session, owner)
     if active + adding > max_active:
         what = "a job" if adding == 1 else f"{adding} jobs"
         raise RateLimited(f"user '{owner}' has {active} queued, running or paused jobs; {what} more would pass "
@@ -100,11 +104,11 @@ def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = 
     Two concurrent requests with one Idempotency-Key meet at the unique index: the loser gets the
     winner's job.
     """
-    check_active_limit(db, owner, 1, max_active)
     job = new_job_row(spec, owner=owner, idempotency_key=idempotency_key,
                       fingerprint_=fingerprint(request) if idempotency_key else None)
     try:
         with db.write() as session:
+            check_active_limit(session, owner, 1, max_active)
             add_queued(session, job)
     except IntegrityError:
         if idempotency_key is None:
