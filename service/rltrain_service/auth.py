@@ -87,10 +87,20 @@ def without_database(settings: Settings, presented: str | None) -> Principal | N
 
 
 def authenticate(db: Database, settings: Settings, presented: str | None) -> Principal:
-    """The principal a presented key stands for; raises ``Unauthorized`` when auth is on and it is bad."""
+    """The principal a presented key stands for; raises ``Unauthorized`` when auth is on and it is bad.
+    Records a stored key's use (at most once a minute)."""
+    principal, row = look_up(db, settings, presented)
+    if row is not None and use_unrecorded(row):
+        note_use(db, row)
+    return principal
+
+
+def look_up(db: Database, settings: Settings, presented: str | None) -> tuple[Principal, ApiKey | None]:
+    """``authenticate`` without recording the use: the principal, and the stored key's row (None for auth
+    off and the operator key). Only reads."""
     known = without_database(settings, presented)
     if known is not None:
-        return known
+        return known, None
     assert presented is not None  # without_database refused a missing key
     with db.read() as session:
         row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(presented)))
@@ -98,19 +108,20 @@ def authenticate(db: Database, settings: Settings, presented: str | None) -> Pri
         raise Unauthorized("invalid or revoked API key")
     if row.user.lower() in RESERVED_USERS:  # made before the names were reserved: it must not act as them
         raise Unauthorized(f"this key's user name '{row.user}' is reserved; create a key for another user")
-    _note_use(db, row)
-    return Principal(row.user, row.id)
+    return Principal(row.user, row.id), row
 
 
-def _note_use(db: Database, row: ApiKey) -> None:
-    """Record when a key was last used (``keys list`` shows it), at most once a minute per key: a busy
-    client must not turn every request into a write. A failed write never fails the request."""
-    now = utcnow()
-    if row.last_used_at is not None and now - row.last_used_at < LAST_USED_RESOLUTION:
-        return
+def use_unrecorded(row: ApiKey) -> bool:
+    """Whether the key's last use is older than ``keys list`` shows (a minute): a busy client must not
+    turn every request into a write."""
+    return row.last_used_at is None or utcnow() - row.last_used_at >= LAST_USED_RESOLUTION
+
+
+def note_use(db: Database, row: ApiKey) -> None:
+    """Record that a key was used now. A failed write never fails the request."""
     try:
         with db.write() as session:
-            session.execute(update(ApiKey).where(ApiKey.id == row.id).values(last_used_at=now))
+            session.execute(update(ApiKey).where(ApiKey.id == row.id).values(last_used_at=utcnow()))
     except SQLAlchemyError:
         log.warning("could not record the use of API key %s", row.id, exc_info=True)
 

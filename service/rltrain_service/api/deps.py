@@ -10,7 +10,8 @@ from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from rltrain_service.auth import Principal, authenticate, without_database
+from rltrain_service.api.inline import read_in_loop
+from rltrain_service.auth import Principal, look_up, note_use, use_unrecorded, without_database
 from rltrain_service.db.engine import Database
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.settings import Settings
@@ -37,15 +38,21 @@ bearer = HTTPBearer(auto_error=False, scheme_name="apiKey", bearerFormat="rlt_..
 async def get_principal(request: Request,
                         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
     """The caller, from ``Authorization: Bearer <key>``; 401 when auth is on and the key is missing or bad.
-    Only a stored key's lookup goes to a thread; auth off and the operator key need no database."""
+    Auth off and the operator key need no database; a stored key is looked up in the event loop where
+    that is cheap (api/inline.py), and its use recorded in a thread once a minute."""
     cached = getattr(request.state, "principal", None)
     if cached is not None:
         return cached
     settings: Settings = request.app.state.settings
     presented = credentials.credentials if credentials is not None else None
-    principal = without_database(settings, presented)
-    if principal is None:
-        principal = await run_in_threadpool(authenticate, request.app.state.db, settings, presented)
+    known = without_database(settings, presented)
+    if known is not None:
+        request.state.principal = known
+        return known
+    db: Database = request.app.state.db
+    principal, row = await read_in_loop(db, look_up, db, settings, presented)
+    if row is not None and use_unrecorded(row):
+        await run_in_threadpool(note_use, db, row)
     request.state.principal = principal
     return principal
 

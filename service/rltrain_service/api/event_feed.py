@@ -23,9 +23,9 @@ from collections import OrderedDict
 from collections.abc import Awaitable, Callable
 from typing import NamedTuple
 
-from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import bindparam, select
 
+from rltrain_service.api.inline import read_in_loop
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Job
 
@@ -151,7 +151,7 @@ class EventFeed:
     async def _poll(self) -> None:
         while self._waiters:
             try:
-                latest = await run_in_threadpool(self._read_last_seqs, list(self._waiters))
+                latest = await read_in_loop(self.db, self._read_last_seqs, list(self._waiters))
             except Exception:  # a transient database error: the next tick tries again
                 log.exception("event feed: reading jobs.last_seq failed")
                 latest = {}

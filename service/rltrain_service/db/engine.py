@@ -8,6 +8,10 @@ which under WAL never blocks a writer.
 SQLite has one writer at a time, so within one process the write transactions queue on a lock of their
 own (``Database.write``) before they ask for SQLite's: a request waits its turn asleep instead of every
 waiting thread polling ``BEGIN IMMEDIATE`` and taking the GIL from the one that holds the lock.
+
+On SQLite a thread may also read on a connection of its own with a short busy timeout
+(``Database.inline_reads``): the API's event loop runs its short reads that way rather than handing each
+to a worker thread (api/inline.py).
 """
 
 from __future__ import annotations
@@ -38,6 +42,9 @@ DEFAULT_LOCK_TIMEOUT = 10.0
 #: Connections kept open per process on SQLite: one per thread that may run a request or a write at once
 #: (the API's thread pool has 40), so a busy API does not open and configure a new one per request.
 SQLITE_POOL_SIZE = 40
+#: SQLite: how long a read on a thread's own connection (``Database.inline_reads``) waits for a lock before
+#: it fails, so that whoever runs it (the API's event loop) can hand the read to a thread instead.
+INLINE_READ_BUSY_MS = 20
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
 APPENDED_EVENTS = "rltrain.appended_events"
 
@@ -70,10 +77,48 @@ class Database:
         self._write = sessionmaker(self.engine, expire_on_commit=False)
         self._read_engine = self.engine.execution_options(**{_READ_OPTION: True})
         self._read = sessionmaker(self._read_engine, expire_on_commit=False)
+        self._inline = threading.local()
+        self._inline_engine: Engine | None = None
+        if self.is_sqlite:
+            # A pool of its own: an inline read is synchronous, so one event loop uses one connection at a
+            # time, and a read that finds none free (several loops at once) fails at once like a locked one.
+            self._inline_engine = create_engine(url, connect_args={"timeout": INLINE_READ_BUSY_MS / 1000},
+                                                pool_size=2, max_overflow=6, pool_timeout=0)
+            _configure_sqlite(self._inline_engine, INLINE_READ_BUSY_MS)
+            self._inline_read_engine = self._inline_engine.execution_options(**{_READ_OPTION: True})
+            self._inline_read = sessionmaker(self._inline_read_engine, expire_on_commit=False)
+
+    @property
+    def reads_inline(self) -> bool:
+        """Whether ``inline_reads`` is available (SQLite: a read is a local file access, not a round trip)."""
+        return self._inline_engine is not None
+
+    @contextmanager
+    def inline_reads(self) -> Iterator[None]:
+        """Within it, this thread's ``read()`` and ``read_connection()`` use connections of their own whose
+        busy timeout is INLINE_READ_BUSY_MS: a read meeting a lock fails fast (OperationalError, "database
+        is locked") instead of waiting, and so does one finding no such connection free (TimeoutError).
+        ``write()`` is refused meanwhile: a write may wait for SQLite's lock for ``lock_timeout``. SQLite
+        only (``reads_inline``)."""
+        if not self.reads_inline:
+            raise RuntimeError("inline reads are for SQLite only")
+        if getattr(self._inline, "on", False):
+            yield
+            return
+        self._inline.on = True
+        try:
+            yield
+        finally:
+            self._inline.on = False
+
+    def _reading_inline(self) -> bool:
+        return bool(getattr(self._inline, "on", False))
 
     @contextmanager
     def write(self) -> Iterator[Session]:
         """A session in a write transaction, committed on success and rolled back on error."""
+        if self._reading_inline():
+            raise RuntimeError("a write inside inline_reads(): a write may wait seconds for SQLite's lock")
         with self._writers_take_turns(), self._write.begin() as session:
             yield session
             appended = session.info.get(APPENDED_EVENTS)
@@ -107,17 +152,21 @@ class Database:
     @contextmanager
     def read(self) -> Iterator[Session]:
         """A session in a read-only transaction."""
-        with self._read() as session, session.begin():
+        maker = self._inline_read if self._reading_inline() else self._read
+        with maker() as session, session.begin():
             yield session
 
     @contextmanager
     def read_connection(self) -> Iterator[Connection]:
         """A Core connection in a read-only transaction: for hot reads that need no ORM session."""
-        with self._read_engine.connect() as connection, connection.begin():
+        engine = self._inline_read_engine if self._reading_inline() else self._read_engine
+        with engine.connect() as connection, connection.begin():
             yield connection
 
     def dispose(self) -> None:
         self.engine.dispose()
+        if self._inline_engine is not None:
+            self._inline_engine.dispose()
         close = getattr(self.on_commit, "close", None)
         if close is not None:
             close()

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Header, Query, Request, Response
 from pydantic import ValidationError
 
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
+from rltrain_service.api.inline import read_in_loop
 from rltrain_service.api.openapi import WITH_BODY, errors
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event
@@ -106,8 +107,10 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobPublic, responses=errors(404))
-def get_job(job_id: str, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep) -> dict[str, Any]:
-    return job_public(store.get_job(db, job_id, principal.user), settings.stale_after_seconds)
+async def get_job(job_id: str, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep) -> dict[str, Any]:
+    # The most frequent request (every client's polling): read in the event loop (api/inline.py).
+    job = await read_in_loop(db, store.get_job, db, job_id, principal.user)
+    return job_public(job, settings.stale_after_seconds)
 
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic, responses=errors(404, 409))

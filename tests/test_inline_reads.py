@@ -1,0 +1,113 @@
+"""The API's reads in the event loop (api/inline.py): the same answers as the plain thread path, a fall back
+to a thread when SQLite is locked, and never a write."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+import threading
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import make_url
+
+from rltrain_service.api.app import create_app
+from rltrain_service.api.inline import read_in_loop
+from rltrain_service.auth import create_key
+from rltrain_service.db.engine import Database
+from rltrain_service.jobs import store
+from rltrain_service.settings import Settings
+from tests.factories import gridworld_spec
+
+API = "/api/v1"
+
+
+def _answers(settings: Settings, key: str) -> tuple[dict, int]:
+    with TestClient(create_app(settings), headers={"Authorization": f"Bearer {key}"}) as client:
+        job = client.post(f"{API}/jobs", json=gridworld_spec()).json()
+        read = client.get(f"{API}/jobs/{job['id']}")
+        missing = client.get(f"{API}/jobs/job_nosuchjob")
+        bad_key = client.get(f"{API}/jobs/{job['id']}", headers={"Authorization": "Bearer rlt_wrong"})
+        assert read.status_code == 200
+        body = read.json()
+        return ({k: v for k, v in body.items() if k not in ("id", "created_at")}
+                | {"missing": missing.json(), "bad_key": bad_key.json()}, body["progress"]["timesteps"])
+
+
+def test_reads_in_the_loop_answer_as_the_thread_path_does(tmp_path, database_url, monkeypatch):
+    """GET /jobs/{id} with a stored key, a missing job and a bad key: the same answers whichever path
+    reads (on PostgreSQL both runs take the thread path)."""
+    settings = Settings(data_dir=tmp_path, database_url=database_url)
+    db = Database(database_url)
+    key = create_key(db, "erin")[1]
+    db.dispose()
+    inline, _ = _answers(settings, key)
+    monkeypatch.setattr(Database, "reads_inline", property(lambda self: False))
+    threaded, _ = _answers(settings, key)
+    assert inline == threaded
+    assert inline["missing"]["error"]["code"] == "not_found" and inline["bad_key"]["error"]["code"] == "unauthorized"
+
+
+def test_a_locked_sqlite_read_waits_in_a_thread_not_in_the_loop(tmp_path):
+    """Another connection's exclusive lock makes WAL readers wait: the loop's read gives up within
+    milliseconds and the thread waits instead, so the loop keeps running, and the read succeeds once
+    the lock is gone."""
+    url = f"sqlite:///{tmp_path / 'rltrain.db'}"
+    from rltrain_service.db.migrate import upgrade_to_head
+
+    upgrade_to_head(url)
+    db = Database(url)
+    assert db.reads_inline
+    job, _ = store.create_job(db, *_request(tmp_path), owner="erin")
+    db.dispose()  # an exclusive lock needs every other connection closed (they open again on use)
+    holder = sqlite3.connect(make_url(url).database, isolation_level=None, check_same_thread=False)
+    holder.execute("PRAGMA locking_mode=EXCLUSIVE")
+    holder.execute("BEGIN EXCLUSIVE")
+    holder.execute("UPDATE jobs SET priority = priority")
+
+    async def main() -> tuple[str, float]:
+        gaps: list[float] = []
+        stop = asyncio.Event()
+
+        async def ticker() -> None:
+            last = time.perf_counter()
+            while not stop.is_set():
+                await asyncio.sleep(0.01)
+                now = time.perf_counter()
+                gaps.append(now - last)
+                last = now
+
+        ticking = asyncio.create_task(ticker())
+        threading.Timer(0.5, holder.close).start()  # closing the connection gives its lock up
+        started = time.perf_counter()
+        read = await read_in_loop(db, store.get_job, db, job.id, "erin")
+        waited = time.perf_counter() - started
+        stop.set()
+        await ticking
+        assert max(gaps) < 0.2, f"the event loop stalled {max(gaps):.3f} s"
+        return read.id, waited
+
+    try:
+        read_id, waited = asyncio.run(main())
+    finally:
+        holder.close()
+        db.dispose()
+    assert read_id == job.id and waited >= 0.4  # it did wait for the lock, in the thread
+
+
+def test_no_write_inside_inline_reads(tmp_path):
+    db = Database(f"sqlite:///{tmp_path / 'rltrain.db'}")
+    try:
+        with db.inline_reads(), pytest.raises(RuntimeError, match="write"), db.write():
+            pass
+    finally:
+        db.dispose()
+
+
+def _request(tmp_path):
+    from rltrain_service.jobs.resolve import resolve_job
+    from rltrain_service.spec import JobCreate
+
+    request = JobCreate.model_validate(gridworld_spec())
+    return request, resolve_job(request, Settings(data_dir=tmp_path))
