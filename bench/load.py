@@ -1,5 +1,5 @@
 """API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50] [--pace S]
-[--training 2]``.
+[--training 2] [--http httpx|aiohttp]``.
 
 One ``rltrain serve`` with 2 workers on a fresh SQLite file. Idle: one client, nothing training, GET
 /jobs/{id} and POST /jobs one after another. Loaded: ``--training`` workers (both by default) training a
@@ -13,15 +13,21 @@ answered, so the API runs flat out and a request's latency is mostly its wait be
 clients' (about clients / throughput). ``--pace S`` makes it an open loop instead: each client starts
 one round (a POST and its 3 GETs) every S seconds, at a random phase, whether or not the last round has
 finished; a POST's latency counts from when its round was due, so a slow API cannot hide its backlog.
+
+The clients run on the same cores as the service, so what they cost is taken from it: ``--http`` picks
+their HTTP library, httpx (the SDK's, the default) or aiohttp (the ``bench`` extra), which spends less CPU
+per request; the output says how many CPU-seconds the clients took.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import random
 import statistics
 import time
+from typing import Any
 
 import httpx
 from websockets.asyncio.client import connect
@@ -44,10 +50,68 @@ def percentiles(samples: list[float]) -> dict[str, float]:
             "mean": statistics.fmean(ordered) * 1000}
 
 
+class Reply:
+    """What the measurements read of a response, whichever library fetched it."""
+
+    def __init__(self, status_code: int, headers: Any, body: bytes):
+        self.status_code, self.headers, self.body = status_code, headers, body
+
+    def json(self) -> Any:
+        return json.loads(self.body)
+
+    def raise_for_status(self) -> None:
+        if self.status_code >= 400:
+            raise RuntimeError(f"HTTP {self.status_code}: {self.body[:200]!r}")
+
+
+class HttpxClients:
+    """The clients' connections through httpx (what the SDK uses)."""
+
+    def __init__(self, url: str, connections: int):
+        self.client = httpx.AsyncClient(base_url=url, headers=AUTH, timeout=60,
+                                        limits=httpx.Limits(max_connections=connections))
+
+    async def get(self, path: str) -> Reply:
+        r = await self.client.get(path)
+        return Reply(r.status_code, r.headers, r.content)
+
+    async def post(self, path: str, json: Any = None) -> Reply:
+        r = await self.client.post(path, json=json)
+        return Reply(r.status_code, r.headers, r.content)
+
+    async def close(self) -> None:
+        await self.client.aclose()
+
+
+class AiohttpClients:
+    """The clients' connections through aiohttp, which costs the shared cores less per request."""
+
+    def __init__(self, url: str, connections: int):
+        import aiohttp
+
+        self.session = aiohttp.ClientSession(base_url=url, headers=AUTH, timeout=aiohttp.ClientTimeout(total=60),
+                                             connector=aiohttp.TCPConnector(limit=connections))
+
+    async def _request(self, method: str, path: str, body: Any = None) -> Reply:
+        async with self.session.request(method, path, json=body) as r:
+            return Reply(r.status, r.headers, await r.read())
+
+    async def get(self, path: str) -> Reply:
+        return await self._request("GET", path)
+
+    async def post(self, path: str, json: Any = None) -> Reply:
+        return await self._request("POST", path, json)
+
+    async def close(self) -> None:
+        await self.session.close()
+
+
+CLIENTS = {"httpx": HttpxClients, "aiohttp": AiohttpClients}
+
 SERVER_SIDE: dict[int, list[float]] = {}  # id(samples) -> the server's own time of each (Server-Timing)
 
 
-async def timed(samples: list[float], request, due: float | None = None) -> httpx.Response:
+async def timed(samples: list[float], request, due: float | None = None) -> Reply:
     """Await ``request``, adding its latency to ``samples``: from ``due`` (when an open loop meant to send
     it) or else from now."""
     started = time.perf_counter() if due is None else due
@@ -60,7 +124,7 @@ async def timed(samples: list[float], request, due: float | None = None) -> http
     return response
 
 
-async def idle(client: httpx.AsyncClient, n: int) -> dict[str, list[float]]:
+async def idle(client: HttpxClients | AiohttpClients, n: int) -> dict[str, list[float]]:
     gets: list[float] = []
     posts: list[float] = []
     job_id = (await client.post("/api/v1/jobs", json=SMALL_JOB)).json()["id"]
@@ -72,7 +136,7 @@ async def idle(client: httpx.AsyncClient, n: int) -> dict[str, list[float]]:
     return {"GET /jobs/{id}": gets, "POST /jobs": posts}
 
 
-async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int,
+async def loaded(client: HttpxClients | AiohttpClients, ws_url: str, clients: int, jobs: int,
                  sockets: int, pace: float, training: int = 2) -> dict[str, list[float]]:
     long_ids = [(await client.post("/api/v1/jobs", json={**LONG_JOB, "seed": i})).json()["id"]
                 for i in range(training)]
@@ -132,8 +196,8 @@ async def loaded(client: httpx.AsyncClient, ws_url: str, clients: int, jobs: int
 
 
 async def measure(url: str, args: argparse.Namespace, pids: dict[str, list[int]]) -> dict[str, dict[str, list[float]]]:
-    limits = httpx.Limits(max_connections=args.clients + 5)
-    async with httpx.AsyncClient(base_url=url, headers=AUTH, timeout=60, limits=limits) as client:
+    client = CLIENTS[args.http](url, args.clients + 5)
+    try:
         quiet = await idle(client, 200)
         before = {name: sum(_cpu_seconds(p) for p in group) for name, group in pids.items()}
         own, wall = time.process_time(), time.perf_counter()
@@ -144,6 +208,8 @@ async def measure(url: str, args: argparse.Namespace, pids: dict[str, list[int]]
         used["clients (this process)"] = time.process_time() - own
         print(f"loaded phase: {wall:.1f} s; CPU seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in used.items()))
         return {"idle": quiet, "loaded": busy}
+    finally:
+        await client.close()
 
 
 def main() -> None:
@@ -155,6 +221,8 @@ def main() -> None:
                         help="seconds between one client's rounds (an open loop); 0: a closed loop (the default)")
     parser.add_argument("--training", type=int, default=2, choices=(0, 1, 2),
                         help="long PPO jobs the 2 workers train meanwhile (0: none, and no sockets either)")
+    parser.add_argument("--http", choices=sorted(CLIENTS), default="httpx",
+                        help="the clients' HTTP library (their CPU comes out of the service's 2 cores)")
     args = parser.parse_args()
     env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000"}
     with running_service(workers=2, extra_env=env) as service:  # a worker with no long job trains small ones
@@ -166,7 +234,7 @@ def main() -> None:
         load = f"each starting a round every {args.pace:g} s (open loop, {offered:.0f} requests/s offered)"
     print(f"API latency, ms, on {machine()}: 1 client idle; then {args.clients} clients submitting {args.jobs} jobs "
           f"(each read back 3 times) {load}, {args.sockets if args.training else 0} sockets following, "
-          f"{args.training} of 2 workers training a long job")
+          f"{args.training} of 2 workers training a long job; clients on {args.http}")
     print("| phase | request | n | p50 | p95 | p99 | mean | server p50 | server p99 |")
     print("|---|---|---|---|---|---|---|---|---|")
     for phase, kinds in results.items():
