@@ -9,11 +9,12 @@ from datetime import datetime
 from typing import Any
 
 from pydantic_core import to_jsonable_python
-from sqlalchemy import insert, select, update
+from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.attributes import set_committed_value
 
 from rltrain_service.db.engine import APPENDED_EVENTS
-from rltrain_service.db.models import EVENTS, Event, Job, utcnow
+from rltrain_service.db.models import EVENTS, JOBS, Event, Job, utcnow
 from rltrain_service.jobs import metric_chunks
 
 
@@ -27,14 +28,34 @@ class NewEvent:
     time: datetime | None = None
 
 
+# Built once: building a statement costs more CPU than running it, and these run inside write transactions
+# (on SQLite, while every other writer of the process waits its turn).
+_BUMP_LAST_SEQ = (update(JOBS).where(JOBS.c.id == bindparam("job_id"))
+                  .values(last_seq=JOBS.c.last_seq + bindparam("n")).returning(JOBS.c.last_seq))
+
+
 def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
     """Insert events with the job's next sequence numbers; return the last one."""
     if not events:
         return 0
-    last = session.execute(
-        update(Job).where(Job.id == job_id).values(last_seq=Job.last_seq + len(events)).returning(Job.last_seq)
-    ).scalar_one()
-    first = last - len(events) + 1
+    last = session.execute(_BUMP_LAST_SEQ, {"job_id": job_id, "n": len(events)}).scalar_one()
+    for held in session.identity_map.values():  # a loaded Job of this session reads the new value
+        if isinstance(held, Job) and held.id == job_id:
+            set_committed_value(held, "last_seq", last)
+    _insert(session, job_id, last - len(events) + 1, events)
+    return last
+
+
+def append_first_events(session: Session, job: Job, events: list[NewEvent]) -> None:
+    """A new job's first events, numbered from 1: the job (not yet flushed) is inserted with its
+    ``last_seq`` already counting them, so no UPDATE is needed (``append_events`` for every later one)."""
+    job.last_seq = len(events)
+    session.add(job)
+    session.flush()
+    _insert(session, job.id, 1, events)
+
+
+def _insert(session: Session, job_id: str, first: int, events: list[NewEvent]) -> None:
     now = utcnow()
     # One executemany of plain rows: the ORM's unit of work would cost ~10x more per event, and workers
     # write events from the training thread.
@@ -46,8 +67,7 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
     metric_chunks.append(session, job_id, metric_chunks.group_points(
         (row["seq"], row["kind"], row["timestep"], row["data"].get("values", {}))
         for row in rows if row["type"] == "metric"))
-    session.info.setdefault(APPENDED_EVENTS, {})[job_id] = last  # for Database.on_commit
-    return last
+    session.info.setdefault(APPENDED_EVENTS, {})[job_id] = first + len(events) - 1  # for Database.on_commit
 
 
 def supersede_metrics_after(session: Session, job_id: str, seq: int) -> int:

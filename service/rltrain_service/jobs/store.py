@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
-from sqlalchemy import Select, cast, exists, func, select, text
+from sqlalchemy import Select, bindparam, cast, exists, func, select, text
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -21,7 +21,7 @@ from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint, Group, Job, Sweep, utcnow
 from rltrain_service.errors import Conflict, NotFound, RateLimited, ValidationFailed
 from rltrain_service.jobs.checkpoint_store import CorruptCheckpoint, checkpoint_store, read_verified
-from rltrain_service.jobs.events import NewEvent, append_events
+from rltrain_service.jobs.events import NewEvent, append_first_events
 from rltrain_service.jobs.status import JobStatus, change_status
 from rltrain_service.jobs.views import stale_since, status_event_data
 from rltrain_service.spec import JobCreate, JobSpec
@@ -57,9 +57,13 @@ def find_idempotent(db: Database, owner: str, key: str, spec: JobCreate) -> Job 
     return find_idempotent_row(db, Job, owner, key, spec)
 
 
+# Built once (each submission runs them; building one costs more CPU than running it).
+_ACTIVE_JOBS = select(func.count()).select_from(Job).where(
+    Job.owner == bindparam("owner"), Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED]))
+
+
 def active_jobs(session: Session, owner: str) -> int:
-    return session.scalar(select(func.count()).select_from(Job).where(
-        Job.owner == owner, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED]))) or 0
+    return session.execute(_ACTIVE_JOBS, {"owner": owner}).scalar() or 0
 
 
 def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None,
@@ -92,9 +96,7 @@ def check_active_limit(session: Session, owner: str, adding: int, max_active: in
 
 def add_queued(session: Session, job: Job) -> None:
     """Insert a new queued job and its first status event."""
-    session.add(job)
-    session.flush()
-    append_events(session, job.id, [NewEvent("status", status_event_data(job))])
+    append_first_events(session, job, [NewEvent("status", status_event_data(job))])
 
 
 def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = "local",
