@@ -11,6 +11,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import make_url
+from starlette.websockets import WebSocketDisconnect
 
 from rltrain_service.api.app import create_app
 from rltrain_service.api.inline import read_in_loop
@@ -30,14 +31,21 @@ def _answers(settings: Settings, key: str) -> tuple[dict, int]:
         missing = client.get(f"{API}/jobs/job_nosuchjob")
         bad_key = client.get(f"{API}/jobs/{job['id']}", headers={"Authorization": "Bearer rlt_wrong"})
         assert read.status_code == 200
+        with client.websocket_connect(f"{API}/jobs/{job['id']}/events?after=0") as ws:
+            first = ws.receive_json()
+        with client.websocket_connect(f"{API}/jobs/job_nosuchjob/events") as ws, \
+                pytest.raises(WebSocketDisconnect) as closed:
+            ws.receive_json()
         body = read.json()
         return ({k: v for k, v in body.items() if k not in ("id", "created_at")}
-                | {"missing": missing.json(), "bad_key": bad_key.json()}, body["progress"]["timesteps"])
+                | {"missing": missing.json(), "bad_key": bad_key.json(),
+                   "socket_first": {k: first[k] for k in ("seq", "type")} | {"status": first["data"]["status"]},
+                   "socket_missing": closed.value.code}, body["progress"]["timesteps"])
 
 
 def test_reads_in_the_loop_answer_as_the_thread_path_does(tmp_path, database_url, monkeypatch):
-    """GET /jobs/{id} with a stored key, a missing job and a bad key: the same answers whichever path
-    reads (on PostgreSQL both runs take the thread path)."""
+    """GET /jobs/{id} with a stored key, a missing job and a bad key, and the job's events socket: the same
+    answers whichever path reads (on PostgreSQL both runs take the thread path)."""
     settings = Settings(data_dir=tmp_path, database_url=database_url)
     db = Database(database_url)
     key = create_key(db, "erin")[1]
@@ -47,6 +55,8 @@ def test_reads_in_the_loop_answer_as_the_thread_path_does(tmp_path, database_url
     threaded, _ = _answers(settings, key)
     assert inline == threaded
     assert inline["missing"]["error"]["code"] == "not_found" and inline["bad_key"]["error"]["code"] == "unauthorized"
+    assert inline["socket_first"] == {"seq": 1, "type": "status", "status": "queued"}
+    assert inline["socket_missing"] == 4404
 
 
 def test_a_locked_sqlite_read_waits_in_a_thread_not_in_the_loop(tmp_path):

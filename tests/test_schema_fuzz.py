@@ -52,10 +52,12 @@ CONFIG = SchemathesisConfig.from_dict({"checks": {"positive_data_acceptance": {
 
 
 # The app is built at import, so that schemathesis can read its document over ASGI when it collects the
-# tests; its database (a fresh SQLite file) is only opened by the fixture, which runs the lifespan.
+# tests. Reading it runs the app's lifespan once, whose sweep runner reads the database at once: the
+# schema is there first (else collection logged "no such table: sweeps").
 DATA_DIR = Path(tempfile.mkdtemp(prefix="rltrain-fuzz-"))
 atexit.register(shutil.rmtree, DATA_DIR, ignore_errors=True)
 DATABASE_URL = f"sqlite:///{DATA_DIR / 'fuzz.db'}"
+upgrade_to_head(DATABASE_URL)
 APP = create_app(Settings(data_dir=DATA_DIR, database_url=DATABASE_URL, max_submissions_per_minute=100_000,
                           max_active_jobs_per_user=100_000))
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP, config=CONFIG)
@@ -64,7 +66,6 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", APP, config=CONFIG)
 @pytest.fixture(scope="module")
 def auth():
     """A real key on the migrated database, the app's lifespan running."""
-    upgrade_to_head(DATABASE_URL)
     db = Database(DATABASE_URL)
     key = create_key(db, "fuzzer")[1]
     db.dispose()

@@ -37,23 +37,26 @@ bearer = HTTPBearer(auto_error=False, scheme_name="apiKey", bearerFormat="rlt_..
 
 async def get_principal(request: Request,
                         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
-    """The caller, from ``Authorization: Bearer <key>``; 401 when auth is on and the key is missing or bad.
-    Auth off and the operator key need no database; a stored key is looked up in the event loop where
-    that is cheap (api/inline.py), and its use recorded in a thread once a minute."""
+    """The caller, from ``Authorization: Bearer <key>``; 401 when auth is on and the key is missing or bad."""
     cached = getattr(request.state, "principal", None)
     if cached is not None:
         return cached
-    settings: Settings = request.app.state.settings
     presented = credentials.credentials if credentials is not None else None
+    principal = await principal_for(request.app.state.db, request.app.state.settings, presented)
+    request.state.principal = principal
+    return principal
+
+
+async def principal_for(db: Database, settings: Settings, presented: str | None) -> Principal:
+    """``auth.authenticate`` for a request or a socket: auth off and the operator key need no database; a
+    stored key is looked up in the event loop where that is cheap (api/inline.py), and its use recorded
+    in a thread once a minute."""
     known = without_database(settings, presented)
     if known is not None:
-        request.state.principal = known
         return known
-    db: Database = request.app.state.db
     principal, row = await read_in_loop(db, look_up, db, settings, presented)
     if row is not None and use_unrecorded(row):
         await run_in_threadpool(note_use, db, row)
-    request.state.principal = principal
     return principal
 
 

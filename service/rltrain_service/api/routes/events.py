@@ -20,8 +20,10 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from pydantic_core import to_jsonable_python
 
+from rltrain_service.api.deps import principal_for
 from rltrain_service.api.event_feed import EncodedEvent, EventFeed
-from rltrain_service.auth import authenticate, bearer_token
+from rltrain_service.api.inline import read_in_loop
+from rltrain_service.auth import bearer_token
 from rltrain_service.db.engine import Database
 from rltrain_service.errors import NotFound, Unauthorized
 from rltrain_service.jobs.events import event_public, events_after
@@ -90,8 +92,8 @@ async def job_events(websocket: WebSocket, job_id: str) -> None:
     feed: EventFeed = websocket.app.state.event_feed
     key, subprotocol = _presented_key(websocket)
     try:
-        principal = await run_in_threadpool(authenticate, db, settings, key)
-        job = await run_in_threadpool(get_job, db, job_id, principal.user)
+        principal = await principal_for(db, settings, key)
+        job = await read_in_loop(db, get_job, db, job_id, principal.user)
     except Unauthorized as exc:
         return await _refuse(websocket, subprotocol, CLOSE_UNAUTHORIZED, exc.message)
     except NotFound:
