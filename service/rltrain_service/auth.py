@@ -89,15 +89,16 @@ def without_database(settings: Settings, presented: str | None) -> Principal | N
 def authenticate(db: Database, settings: Settings, presented: str | None) -> Principal:
     """The principal a presented key stands for; raises ``Unauthorized`` when auth is on and it is bad.
     Records a stored key's use (at most once a minute)."""
-    principal, row = look_up(db, settings, presented)
-    if row is not None and use_unrecorded(row):
-        note_use(db, row)
+    principal, unrecorded = look_up(db, settings, presented)
+    if unrecorded is not None:
+        note_use(db, unrecorded)
     return principal
 
 
 def look_up(db: Database, settings: Settings, presented: str | None) -> tuple[Principal, ApiKey | None]:
-    """``authenticate`` without recording the use: the principal, and the stored key's row (None for auth
-    off and the operator key). Only reads."""
+    """``authenticate`` without recording the use: the principal, and the stored key's row when its use is
+    due to be recorded (``note_use``; None for auth off, the operator key, and a key whose last use is less
+    than a minute old, so that a busy client does not turn every request into a write). Only reads."""
     known = without_database(settings, presented)
     if known is not None:
         return known, None
@@ -108,13 +109,8 @@ def look_up(db: Database, settings: Settings, presented: str | None) -> tuple[Pr
         raise Unauthorized("invalid or revoked API key")
     if row.user.lower() in RESERVED_USERS:  # made before the names were reserved: it must not act as them
         raise Unauthorized(f"this key's user name '{row.user}' is reserved; create a key for another user")
-    return Principal(row.user, row.id), row
-
-
-def use_unrecorded(row: ApiKey) -> bool:
-    """Whether the key's last use is older than ``keys list`` shows (a minute): a busy client must not
-    turn every request into a write."""
-    return row.last_used_at is None or utcnow() - row.last_used_at >= LAST_USED_RESOLUTION
+    unrecorded = row.last_used_at is None or utcnow() - row.last_used_at >= LAST_USED_RESOLUTION
+    return Principal(row.user, row.id), row if unrecorded else None
 
 
 def note_use(db: Database, row: ApiKey) -> None:

@@ -11,7 +11,7 @@ from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from rltrain_service.api.inline import read_in_loop
-from rltrain_service.auth import Principal, look_up, note_use, use_unrecorded, without_database
+from rltrain_service.auth import Principal, look_up, note_use, without_database
 from rltrain_service.db.engine import Database
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.settings import Settings
@@ -54,9 +54,9 @@ async def principal_for(db: Database, settings: Settings, presented: str | None)
     known = without_database(settings, presented)
     if known is not None:
         return known
-    principal, row = await read_in_loop(db, look_up, db, settings, presented)
-    if row is not None and use_unrecorded(row):
-        await run_in_threadpool(note_use, db, row)
+    principal, unrecorded = await read_in_loop(db, look_up, db, settings, presented)
+    if unrecorded is not None:
+        await run_in_threadpool(note_use, db, unrecorded)
     return principal
 
 

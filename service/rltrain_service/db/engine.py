@@ -102,7 +102,7 @@ class Database:
         only (``reads_inline``)."""
         if not self.reads_inline:
             raise RuntimeError("inline reads are for SQLite only")
-        if getattr(self._inline, "on", False):
+        if self._reading_inline():
             yield
             return
         self._inline.on = True
