@@ -188,7 +188,45 @@ def test_cancel_and_pause_land_within_5_s(server, claimer, action, status):
     if action == "pause":  # and it resumes where it stopped
         assert httpx.post(f"{server.url}/api/v1/jobs/{job_id}/resume", headers=AUTH).status_code in (200, 202)
         wait_until(lambda: job(server, job_id)["status"] == "running", timeout=60, what="resumed on Ray")
-        httpx.post(f"{server.url}/api/v1/jobs/{job_id}/cancel", headers=AUTH)
+        assert httpx.post(f"{server.url}/api/v1/jobs/{job_id}/cancel", headers=AUTH).status_code in (200, 202)
+        wait_until(lambda: job(server, job_id)["status"] == "cancelled", timeout=10, what="cancelled")
+
+
+#: Another Ray driver that takes every CPU of the cluster with actors of its own, so that the claimer's
+#: next actor waits for room (the claimer counts only its own actors against the nodes' totals).
+HOG = """
+import ray, sys, time
+ray.init(address=sys.argv[1], namespace="hog", log_to_driver=False)
+Hog = ray.remote(num_cpus=1)(type("Hog", (), {"ping": lambda self: 1}))
+hogs = [Hog.remote() for _ in range(int(sys.argv[2]))]
+ray.get([h.ping.remote() for h in hogs])
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.parametrize("action, status", [("cancel", "cancelled"), ("pause", "paused")])
+def test_a_stop_asked_before_the_actor_starts_lands_at_once(server, claimer, cluster, action, status):
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    hog = subprocess.Popen([sys.executable, "-c", HOG, cluster.address, str(len(cluster.worker_nodes))],
+                           stdout=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    try:
+        assert hog.stdout is not None and hog.stdout.readline().strip() == "ready"
+        job_id = submit(server, total_timesteps=500_000)
+        wait_until(lambda: job(server, job_id)["status"] == "running", timeout=60, what="claimed")
+        time.sleep(1.0)  # its actor waits for a CPU
+        assert node_of(server, job_id) is None
+        asked = time.monotonic()
+        assert httpx.post(f"{server.url}/api/v1/jobs/{job_id}/{action}", headers=AUTH).status_code in (200, 202)
+        wait_until(lambda: job(server, job_id)["status"] == status, timeout=5, what=f"{action} lands")
+        assert time.monotonic() - asked < 5
+    finally:
+        os.killpg(hog.pid, signal.SIGKILL)
+        hog.wait(10)
+    if action == "pause":  # nothing was lost: it resumes and trains once there is room
+        assert httpx.post(f"{server.url}/api/v1/jobs/{job_id}/resume", headers=AUTH).status_code in (200, 202)
+        wait_until(lambda: job(server, job_id)["progress"]["timesteps"] > 500, timeout=120, what="resumed")
+        assert httpx.post(f"{server.url}/api/v1/jobs/{job_id}/cancel", headers=AUTH).status_code in (200, 202)
         wait_until(lambda: job(server, job_id)["status"] == "cancelled", timeout=10, what="cancelled")
 
 

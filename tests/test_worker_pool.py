@@ -24,3 +24,15 @@ def test_idle_workers_stop_at_once_when_asked(settings, db):
         took = time.monotonic() - started
     assert [p.exitcode for p in pool._processes] == [0, 0]  # they exited themselves, not killed
     assert took < 10
+
+
+def test_a_worker_asked_to_stop_while_it_starts_exits_cleanly(settings):
+    # Stopped at once, the workers are still loading torch: each exits by itself, not by the signal's
+    # default action (exit code -15), and without waiting to finish starting up.
+    pool = WorkerPool(settings.model_copy(update={"warm_up": False}), count=2)
+    pool.start()
+    started = time.monotonic()
+    pool.stop(timeout=20)
+    took = time.monotonic() - started
+    assert [p.exitcode for p in pool._processes] == [0, 0]
+    assert took < 15

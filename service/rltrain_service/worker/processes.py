@@ -47,10 +47,27 @@ def watch_parent(parent_pid: int, shutdown: threading.Event, wakeup: Any) -> Non
 
 
 def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = None,
-                        parent_pid: int | None = None) -> None:
+                        parent_pid: int | None = None, ready: Any = None) -> None:
     """Entry point of one worker process. ``wakeup`` (a multiprocessing Event) is set when a job is
     queued, so an idle worker claims it at once instead of at its next poll. (Its commits tell the API
-    by the database's own signal, event_signal.py.)"""
+    by the database's own signal, event_signal.py.) ``ready`` is set once a SIGTERM would stop it
+    cleanly: before that, the signal's default action kills it."""
+    shutdown = threading.Event()
+
+    def request_shutdown(*_: object) -> None:
+        shutdown.set()
+        if wakeup is not None:
+            # End an idle wait now, from another thread: the handler runs on the main thread, which is
+            # usually inside ``wakeup.wait()``, and a multiprocessing Event's set() blocks until every
+            # waiter has woken, so calling it here would wait for itself (the pool then killed the
+            # worker after 25 s).
+            threading.Thread(target=wakeup.set, name="wake-on-shutdown", daemon=True).start()
+
+    # First of all, so that a stop asked while the worker is still loading torch ends it cleanly.
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, request_shutdown)
+    if ready is not None:
+        ready.set()
     # Size the native thread pools (OpenMP, OpenBLAS, MKL) before numpy and torch load them: pools as
     # wide as the machine, in every worker at once, spin against each other and slow training.
     threads = str(settings_data.get("torch_threads", 1))
@@ -70,19 +87,8 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
         os.nice(settings.worker_nice)
     torch.set_num_threads(settings.torch_threads)
     load_plugins(settings)
-    shutdown = threading.Event()
-
-    def request_shutdown(*_: object) -> None:
-        shutdown.set()
-        if wakeup is not None:
-            # End an idle wait now, from another thread: the handler runs on the main thread, which is
-            # usually inside ``wakeup.wait()``, and a multiprocessing Event's set() blocks until every
-            # waiter has woken, so calling it here would wait for itself (the pool then killed the
-            # worker after 25 s).
-            threading.Thread(target=wakeup.set, name="wake-on-shutdown", daemon=True).start()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, request_shutdown)
+    if shutdown.is_set():  # asked to stop while starting: it holds no job yet
+        return
     if parent_pid is not None:
         watch_parent(parent_pid, shutdown, wakeup)
     if settings.warm_up:
@@ -111,11 +117,13 @@ class WorkerPool:
         self._supervisor: threading.Thread | None = None
         self._started = 0
         self.wakeup = self._ctx.Event()  # set by the API when a job is queued
+        self._ready: dict[str, Any] = {}  # per process name: set once a SIGTERM stops it cleanly
 
     def _spawn(self) -> mp.process.BaseProcess:
         self._started += 1
         name = f"worker-{self._started}"
-        args = (self.settings.model_dump(mode="json"), name, self.wakeup, os.getpid())
+        self._ready[name] = ready = self._ctx.Event()
+        args = (self.settings.model_dump(mode="json"), name, self.wakeup, os.getpid(), ready)
         process = self._ctx.Process(target=worker_process_main, args=args, name=name)
         process.start()
         return process
@@ -130,6 +138,7 @@ class WorkerPool:
             for i, process in enumerate(self._processes):
                 if not process.is_alive() and not self._stopping.is_set():
                     log.warning("%s exited with code %s; starting a replacement", process.name, process.exitcode)
+                    self._ready.pop(process.name, None)
                     self._processes[i] = self._spawn()
 
     @property
@@ -139,10 +148,13 @@ class WorkerPool:
     def stop(self, timeout: float = 25.0) -> None:
         """Ask every worker to stop (their running jobs go back to the queue) and wait for them."""
         self._stopping.set()
+        deadline = time.monotonic() + timeout
         for process in self._processes:
             if process.is_alive() and process.pid:
+                # One still starting (spawn, imports) is given until its handler is in place: the signal's
+                # default action would kill it rather than let it exit.
+                self._ready[process.name].wait(max(min(deadline - time.monotonic(), 5.0), 0.0))
                 process.terminate()
-        deadline = time.monotonic() + timeout
         for process in self._processes:
             process.join(max(deadline - time.monotonic(), 0.1))
             if process.is_alive():

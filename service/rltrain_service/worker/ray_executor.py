@@ -338,13 +338,23 @@ class RayExecutor:
                 self._hand_back(run, f"no Ray node started it within {self.settings.ray_placement_seconds:g} s")
                 return False
             try:
-                for c in (claim, *claim.packed):
-                    heartbeat(self.db, c, self.settings.lease_seconds)
+                replies = [heartbeat(self.db, c, self.settings.lease_seconds) for c in (claim, *claim.packed)]
             except LeaseLost:
                 return False
             except Exception as exc:
                 if not is_transient(exc):
                     raise
+                continue
+            if not claim.packed and (replies[0].cancel_requested or replies[0].pause_requested):
+                # Asked to stop before its actor has started (a new actor loads torch: seconds): nothing
+                # of this attempt to checkpoint, so it stops now rather than once the actor trains.
+                self._kill(run.actor)
+                status = JobStatus.CANCELLED if replies[0].cancel_requested else JobStatus.PAUSED
+                try:
+                    finish_job(self.db, self.store, claim, status)
+                except LeaseLost:
+                    pass
+                return False
         try:
             where = ray.get(ready)
         except ray.exceptions.RayError as exc:  # it never ran: the job goes back at once
