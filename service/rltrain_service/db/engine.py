@@ -24,14 +24,17 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+from rltrain_service.db.combine import WriteCombiner
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
+
+T = TypeVar("T")
 
 _READ_OPTION = "rltrain_read_only"
 #: SQLite: when this thread's write must give up (its turn and SQLite's lock share one lock timeout).
@@ -79,6 +82,7 @@ class Database:
         self._read = sessionmaker(self._read_engine, expire_on_commit=False)
         self._inline = threading.local()
         self._inline_engine: Engine | None = None
+        self.combiner = WriteCombiner(self) if self.is_sqlite else None
         if self.is_sqlite:
             # A pool of its own: an inline read is synchronous, so one event loop uses one connection at a
             # time, and a read that finds none free (several loops at once) fails at once like a locked one.
@@ -127,6 +131,17 @@ class Database:
                     session.execute(NOTIFY, {"line": encode_line(job_id, seq)})
         if appended and self.on_commit is not None:
             self.on_commit(appended)
+
+    def write_combined(self, work: Callable[[Session], T]) -> T:
+        """``work(session)`` in a write transaction, committed when this returns, as in ``write()``; on
+        SQLite the transaction may be shared with other threads' works waiting at the same moment, one
+        savepoint each (group commit: db/combine.py). For short writes under contention (a submission)."""
+        if self._reading_inline():
+            raise RuntimeError("a write inside inline_reads(): a write may wait seconds for SQLite's lock")
+        if self.combiner is None:  # PostgreSQL: writers run side by side
+            with self.write() as session:
+                return work(session)
+        return self.combiner.run(work)
 
     @contextmanager
     def _writers_take_turns(self) -> Iterator[None]:

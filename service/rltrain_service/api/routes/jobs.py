@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
@@ -35,14 +36,17 @@ StatusFilter = Literal["queued", "running", "paused", "succeeded", "failed", "ca
 
 
 @router.post("", status_code=201, response_model=JobPublic, responses={**WITH_BODY, **errors(409, 429)})
-def create_job(
+async def create_job(
     spec: JobCreate, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep, request: Request,
     response: Response,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ) -> dict[str, Any]:
     """Validate and queue a training job. With an ``Idempotency-Key`` header, a retried request returns
     the job the first one created instead of creating another."""
-    return _submit(spec, db, settings, principal.user, request, response, idempotency_key)
+    # The submission runs in a thread (it writes); the response is checked and encoded here in the loop. A
+    # plain ``def`` route would hand the response to a second thread for that (FastAPI validates a sync
+    # route's return value in the thread pool): under load each hand-off waits for the loop and the GIL.
+    return await run_in_threadpool(_submit, spec, db, settings, principal.user, request, response, idempotency_key)
 
 
 @router.post("/{job_id}/clone", status_code=201, response_model=JobPublic,
