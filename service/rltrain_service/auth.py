@@ -15,7 +15,7 @@ import secrets
 from dataclasses import dataclass
 from datetime import timedelta
 
-from sqlalchemy import select, update
+from sqlalchemy import bindparam, select, update
 from sqlalchemy.exc import SQLAlchemyError
 
 from rltrain_service.db.engine import Database
@@ -95,31 +95,37 @@ def authenticate(db: Database, settings: Settings, presented: str | None) -> Pri
     return principal
 
 
-def look_up(db: Database, settings: Settings, presented: str | None) -> tuple[Principal, ApiKey | None]:
-    """``authenticate`` without recording the use: the principal, and the stored key's row when its use is
+# Built once, and read as a Core row rather than an ORM object: every request with a stored key runs it
+# (an inline lookup took 240-340 us with the ORM object, 80-120 us with this; a GET /jobs/{id} is 1.4-2.6 ms).
+_KEY_BY_HASH = select(ApiKey.id, ApiKey.user, ApiKey.revoked_at, ApiKey.last_used_at).where(
+    ApiKey.key_hash == bindparam("key_hash"))
+
+
+def look_up(db: Database, settings: Settings, presented: str | None) -> tuple[Principal, str | None]:
+    """``authenticate`` without recording the use: the principal, and the stored key's id when its use is
     due to be recorded (``note_use``; None for auth off, the operator key, and a key whose last use is less
     than a minute old, so that a busy client does not turn every request into a write). Only reads."""
     known = without_database(settings, presented)
     if known is not None:
         return known, None
     assert presented is not None  # without_database refused a missing key
-    with db.read() as session:
-        row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(presented)))
+    with db.read_connection() as connection:
+        row = connection.execute(_KEY_BY_HASH, {"key_hash": hash_key(presented)}).first()
     if row is None or row.revoked_at is not None:
         raise Unauthorized("invalid or revoked API key")
     if row.user.lower() in RESERVED_USERS:  # made before the names were reserved: it must not act as them
         raise Unauthorized(f"this key's user name '{row.user}' is reserved; create a key for another user")
     unrecorded = row.last_used_at is None or utcnow() - row.last_used_at >= LAST_USED_RESOLUTION
-    return Principal(row.user, row.id), row if unrecorded else None
+    return Principal(row.user, row.id), row.id if unrecorded else None
 
 
-def note_use(db: Database, row: ApiKey) -> None:
+def note_use(db: Database, key_id: str) -> None:
     """Record that a key was used now. A failed write never fails the request."""
     try:
         with db.write() as session:
-            session.execute(update(ApiKey).where(ApiKey.id == row.id).values(last_used_at=utcnow()))
+            session.execute(update(ApiKey).where(ApiKey.id == key_id).values(last_used_at=utcnow()))
     except SQLAlchemyError:
-        log.warning("could not record the use of API key %s", row.id, exc_info=True)
+        log.warning("could not record the use of API key %s", key_id, exc_info=True)
 
 
 def bearer_token(header: str | None) -> str | None:

@@ -148,8 +148,8 @@ def unregister_executor(db: Database, executor_id: str) -> None:
 def live_nodes(db: Database) -> list[tuple[str, Node]]:
     """``(executor kind, node)`` for every node of every live executor (none: no claimer is running)."""
     since = utcnow() - timedelta(seconds=LIVE_SECONDS)
-    with db.read() as session:
-        rows = session.execute(select(Executor.kind, Executor.nodes).where(Executor.seen_at >= since)).all()
+    with db.read_connection() as connection:  # every submission asks: no ORM session for two columns
+        rows = connection.execute(select(Executor.kind, Executor.nodes).where(Executor.seen_at >= since)).all()
     return [(kind, Node(**node)) for kind, nodes in rows for node in nodes]
 
 
