@@ -17,7 +17,7 @@ from datetime import timedelta
 from enum import Enum
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import bindparam, delete, select
 
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Executor, utcnow
@@ -145,11 +145,15 @@ def unregister_executor(db: Database, executor_id: str) -> None:
         session.execute(delete(Executor).where(Executor.id == executor_id))
 
 
+# Every submission runs it: built once, and read on a Core connection (no ORM session for two columns).
+_LIVE_EXECUTORS = select(Executor.kind, Executor.nodes).where(Executor.seen_at >= bindparam("since"))
+
+
 def live_nodes(db: Database) -> list[tuple[str, Node]]:
     """``(executor kind, node)`` for every node of every live executor (none: no claimer is running)."""
     since = utcnow() - timedelta(seconds=LIVE_SECONDS)
-    with db.read_connection() as connection:  # every submission asks: no ORM session for two columns
-        rows = connection.execute(select(Executor.kind, Executor.nodes).where(Executor.seen_at >= since)).all()
+    with db.read_connection() as connection:
+        rows = connection.execute(_LIVE_EXECUTORS, {"since": since}).all()
     return [(kind, Node(**node)) for kind, nodes in rows for node in nodes]
 
 
