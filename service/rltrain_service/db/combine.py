@@ -16,7 +16,8 @@ if they had committed just before it).
 A caller whose work is not yet taken into a batch gives up after the database's lock timeout, as a
 plain write would ("database is locked", a transient fault); once taken, it waits for the batch's end
 (bounded by the leader's own lock timeout and the batch's statements), so no caller is told "failed"
-about work that then commits.
+about work that then commits. A caller may so wait up to about twice the lock timeout in all: once for a
+batch to take it, once for that batch's leader to take SQLite's lock.
 """
 
 from __future__ import annotations
