@@ -159,3 +159,22 @@ def test_two_submissions_with_one_idempotency_key_in_one_batch_give_one_job(sqli
         (first, created_first), (second, created_second) = (f.result(10) for f in futures)
     assert first.id == second.id and sorted([created_first, created_second]) == [False, True]
     assert _count(sqlite_db, Job) == 1
+
+
+def test_with_more_queued_than_one_batch_takes_every_caller_gets_its_own_work_done(sqlite_db, monkeypatch):
+    from rltrain_service.db import combine
+
+    monkeypatch.setattr(combine, "MAX_BATCH", 2)
+    _, spec = _spec()
+    jobs = [new_job_row(spec, owner="alice") for _ in range(7)]
+    with ThreadPoolExecutor(7) as pool:
+        with sqlite_db.write():
+            first = pool.submit(sqlite_db.write_combined, _insert(jobs[0]))
+            while sqlite_db.combiner.batches == 0:
+                time.sleep(0.005)
+            rest = [pool.submit(sqlite_db.write_combined, _insert(job)) for job in jobs[1:]]
+            _wait_for_queued(sqlite_db, 6)
+        results = [first.result(10), *(f.result(10) for f in rest)]
+    assert results == [job.id for job in jobs]  # each caller its own job, none reported done unwritten
+    assert sqlite_db.combiner.batches == 4  # the first alone, then 6 in batches of at most 2
+    assert _count(sqlite_db, Job) == 7

@@ -77,7 +77,9 @@ class WriteCombiner:
                 self._changed.wait(left)
             if not item.done:
                 self._leading = True
-                batch, self._queued = self._queued[:MAX_BATCH], self._queued[MAX_BATCH:]
+                # Its own work first: with more than MAX_BATCH queued, a leader must not run only others'.
+                others = [queued for queued in self._queued if queued is not item]
+                batch, self._queued = [item, *others[:MAX_BATCH - 1]], others[MAX_BATCH - 1:]
                 for queued in batch:
                     queued.taken = True
         if not item.done:
