@@ -153,7 +153,9 @@ class WorkerPool:
             if process.is_alive() and process.pid:
                 # One still starting (spawn, imports) is given until its handler is in place: the signal's
                 # default action would kill it rather than let it exit.
-                self._ready[process.name].wait(max(min(deadline - time.monotonic(), 5.0), 0.0))
+                ready = self._ready.get(process.name)  # (a replacement started as the stop began: none)
+                if ready is not None:
+                    ready.wait(max(min(deadline - time.monotonic(), 5.0), 0.0))
                 process.terminate()
         for process in self._processes:
             process.join(max(deadline - time.monotonic(), 0.1))
