@@ -348,12 +348,7 @@ class RayExecutor:
             if not claim.packed and (replies[0].cancel_requested or replies[0].pause_requested):
                 # Asked to stop before its actor has started (a new actor loads torch: seconds): nothing
                 # of this attempt to checkpoint, so it stops now rather than once the actor trains.
-                self._kill(run.actor)
-                status = JobStatus.CANCELLED if replies[0].cancel_requested else JobStatus.PAUSED
-                try:
-                    finish_job(self.db, self.store, claim, status)
-                except LeaseLost:
-                    pass
+                self._stop_now(run, cancel=replies[0].cancel_requested)
                 return False
         try:
             where = ray.get(ready)
@@ -416,15 +411,19 @@ class RayExecutor:
             run.stop_asked_at = now
         if now - run.stop_asked_at < self.settings.ray_stop_grace_seconds:
             return False
-        self._kill(run.actor)
-        status = JobStatus.CANCELLED if row[0] else JobStatus.PAUSED
         note = NewEvent("log", {"level": "warning", "message": f"the job did not stop within "
                                 f"{self.settings.ray_stop_grace_seconds:g} s of the request; its Ray actor was killed"})
+        self._stop_now(run, cancel=bool(row[0]), events_before=[note])
+        return True
+
+    def _stop_now(self, run: _Running, *, cancel: bool, events_before: list[NewEvent] | None = None) -> None:
+        """Kill the job's actor and record it cancelled (or paused) under the claim's lease."""
+        self._kill(run.actor)
+        status = JobStatus.CANCELLED if cancel else JobStatus.PAUSED
         try:
-            finish_job(self.db, self.store, run.claim, status, events_before=[note])
+            finish_job(self.db, self.store, run.claim, status, events_before=events_before or [])
         except LeaseLost:
             pass  # it ended by itself meanwhile
-        return True
 
     def _hand_back(self, run: _Running, why: str) -> None:
         self._kill(run.actor)
