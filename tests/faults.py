@@ -11,6 +11,8 @@ from contextlib import contextmanager
 
 from sqlalchemy import Engine, event
 
+from rltrain_service.db.engine import Database
+
 
 def _driver_error(engine: Engine, kind: str) -> Exception:
     if engine.dialect.name == "sqlite":
@@ -29,22 +31,26 @@ def is_write(statement: str) -> bool:
 
 
 @contextmanager
-def failing_statements(engine: Engine, kind: str = "disk_full",
+def failing_statements(target: Engine | Database, kind: str = "disk_full",
                        when: Callable[[str], bool] = is_write) -> Iterator[threading.Event]:
     """While the yielded event is set (it starts set), every statement ``when`` picks fails with the
-    driver's own ``kind`` error. Clear the event to end the fault."""
+    driver's own ``kind`` error, on the engine or on every engine of the Database (a full disk fails
+    every connection to the file). Clear the event to end the fault."""
+    engines = target.engines if isinstance(target, Database) else (target,)
     active = threading.Event()
     active.set()
 
     def before(conn, cursor, statement, parameters, context, executemany):
         if active.is_set() and when(statement):
-            raise _driver_error(engine, kind)
+            raise _driver_error(engines[0], kind)
 
-    event.listen(engine, "before_cursor_execute", before)
+    for engine in engines:
+        event.listen(engine, "before_cursor_execute", before)
     try:
         yield active
     finally:
-        event.remove(engine, "before_cursor_execute", before)
+        for engine in engines:
+            event.remove(engine, "before_cursor_execute", before)
 
 
 @contextmanager

@@ -161,7 +161,7 @@ def test_a_full_or_read_only_disk_mid_training_does_not_fail_the_job(settings, d
     job = add_job(db, **LONG_JOB)
     running = _Running(settings, db, job.id)
     _wait_for_progress(db, job.id, 1000)
-    with failing_statements(running.worker.db.engine, kind):
+    with failing_statements(running.worker.db, kind):
         time.sleep(2.0)
         assert _job(db, job.id).status == "running"
     finished = running.finish()
@@ -174,7 +174,7 @@ def test_a_fault_past_the_lease_hands_the_job_back_and_it_resumes_from_its_check
     job = add_job(db, **LONG_JOB)
     running = _Running(settings, db, job.id)
     _wait_for_progress(db, job.id, 2500)  # past the first periodic checkpoint
-    with failing_statements(running.worker.db.engine, "disk_full"):
+    with failing_statements(running.worker.db, "disk_full"):
         time.sleep(3.0)  # the writes give up after a lease; so does the hand-back
     finished = running.finish()
     assert finished.status == "succeeded", (finished.error_code, finished.error_message)
@@ -186,7 +186,7 @@ def test_a_fault_past_the_lease_hands_the_job_back_and_it_resumes_from_its_check
 def test_a_write_the_database_refuses_for_good_fails_with_storage_error_and_no_sql(settings, db):
     job = add_job(db, **LONG_JOB)
     running = _Running(settings, db, job.id)
-    with failing_statements(running.worker.db.engine, "blob_too_big", when=lambda s: "INTO checkpoint_blobs" in s):
+    with failing_statements(running.worker.db, "blob_too_big", when=lambda s: "INTO checkpoint_blobs" in s):
         finished = running.finish()
     assert finished.status == "failed" and finished.error_code == "storage_error"
     for leak in ("INSERT", "[SQL", "checkpoint_blobs", "parameters", "/"):
@@ -239,7 +239,7 @@ def test_a_storage_fault_is_a_503_the_connection_survives_and_the_sdk_retries(tm
         connection.request("GET", "/healthz")
         assert connection.getresponse().read() and connection.sock is not None
         socket_before = connection.sock
-        with failing_statements(app.state.db.engine, "disk_full"):
+        with failing_statements(app.state.db, "disk_full"):
             connection.request("POST", f"{API}/jobs", body=json.dumps(gridworld_spec()), headers=headers)
             reply = connection.getresponse()
             body = json.loads(reply.read())
@@ -256,7 +256,7 @@ def test_a_storage_fault_is_a_503_the_connection_survives_and_the_sdk_retries(tm
         assert connection.sock is socket_before
         connection.close()
 
-        with failing_statements(app.state.db.engine, "disk_full") as fault:
+        with failing_statements(app.state.db, "disk_full") as fault:
             threading.Timer(1.5, fault.clear).start()
             with Client(f"http://127.0.0.1:{running.port}", api_key=key, max_retries=10) as client:
                 job = client.submit(**gridworld_spec())  # answered 503 until the fault clears, then created

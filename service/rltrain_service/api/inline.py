@@ -1,4 +1,5 @@
-"""``read_in_loop``: a short read the event loop runs itself where that is cheap, instead of in a thread.
+"""``read_in_loop`` and ``write_in_loop``: short reads and writes the event loop runs itself where that is
+cheap, instead of in a thread.
 
 A plain ``def`` route runs in a worker thread, and on these small reads the hand-off (a queue, a
 condition, two GIL switches) costs the API more CPU than the read: a third of a GET /jobs/{id}
@@ -8,10 +9,22 @@ a lock (rare under WAL: another connection's exclusive lock, a recovery) fails a
 and is run again in a thread, where it may wait as long as any read. On PostgreSQL every read is a round
 trip that may hang on the network: there it always goes to a thread, which is also the plain version of
 this function (tests/test_inline_reads.py holds the two equal).
+
+A submission's write is as short (a few rows), but it may wait for SQLite's write lock, which a worker
+holds while it commits metrics, for as long as the lock timeout. In a thread that wait was cheap, but the
+transaction was not: under load each of its SQLite calls gave up the GIL and waited up to a switch interval
+to take it back from the busy loop: a POST's transaction took p50 23 / p90 115 ms (2 ms idle), and getting
+to its thread and back p50 50 ms more (docs/benchmarks.md, sixteenth session). ``write_in_loop`` runs the
+write in the loop on a connection of its own (``Database.transaction(wait=False)``) once the lock is free, and waits
+for it asleep in the loop between tries, so other requests run meanwhile. On PostgreSQL the write goes to a
+thread as before, which is also the plain version (tests/test_inline_writes.py holds the two equal).
 """
 
 from __future__ import annotations
 
+import asyncio
+import functools
+import time
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar
 
@@ -19,7 +32,8 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
-from rltrain_service.db.engine import Database
+from rltrain_service.db.engine import Database, WriteWouldWait
+from rltrain_service.db.faults import sqlite_lock_timeout
 
 P = ParamSpec("P")
 T = TypeVar("T")
@@ -38,3 +52,34 @@ async def read_in_loop(db: Database, read: Callable[P, T], *args: P.args, **kwar
             if "locked" not in str(exc.orig).lower():
                 raise
     return await run_in_threadpool(read, *args, **kwargs)
+
+
+#: Seconds between a waiting inline write's tries for the lock: from the first to the last, growing 1.5x.
+#: Short, because the locks it waits for are held for milliseconds (a worker's commit).
+WRITE_RETRY_DELAYS = (0.0005, 0.002)
+
+
+async def write_in_loop(db: Database, write: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
+    """``write(*args, **kwargs)`` in one write transaction (``write``'s own ``db.write()`` blocks are
+    savepoints of it), committed when this returns: in the event loop on SQLite, waiting asleep for the
+    writer turn and SQLite's lock, and failing as a plain write does ("database is locked", a transient
+    fault) when they stay taken for the database's lock timeout; in a thread on PostgreSQL. ``write`` must
+    be short (a few rows): while it runs nothing else in the API does."""
+    if not db.reads_inline:
+        return await run_in_threadpool(functools.partial(_in_one_transaction, db, write, *args, **kwargs))
+    deadline = time.monotonic() + db.lock_timeout
+    delay, longest = WRITE_RETRY_DELAYS
+    while True:
+        try:
+            with db.transaction(wait=False):
+                return write(*args, **kwargs)
+        except WriteWouldWait:
+            if time.monotonic() + delay > deadline:
+                raise sqlite_lock_timeout() from None
+        await asyncio.sleep(delay)
+        delay = min(delay * 1.5, longest)
+
+
+def _in_one_transaction(db: Database, write: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
+    with db.transaction():
+        return write(*args, **kwargs)

@@ -22,15 +22,15 @@ batch to take it, once for that batch's leader to take SQLite's lock.
 
 from __future__ import annotations
 
-import sqlite3
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
-from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
+
+from rltrain_service.db.faults import sqlite_lock_timeout
 
 if TYPE_CHECKING:
     from rltrain_service.db.engine import Database
@@ -73,7 +73,7 @@ class WriteCombiner:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self._queued.remove(item)
-                    raise OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked"))
+                    raise sqlite_lock_timeout()
                 self._changed.wait(left)
             if not item.done:
                 self._leading = True

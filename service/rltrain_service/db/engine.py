@@ -11,7 +11,9 @@ waiting thread polling ``BEGIN IMMEDIATE`` and taking the GIL from the one that 
 
 On SQLite a thread may also read on a connection of its own with a short busy timeout
 (``Database.inline_reads``): the API's event loop runs its short reads that way rather than handing each
-to a worker thread (api/inline.py).
+to a worker thread (api/inline.py). It may also write on one without ever waiting
+(``Database.transaction(wait=False)``): the write lock is taken at once or not at all, and the loop, not
+SQLite's busy handler, does the waiting, asleep between tries.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from rltrain_service.db.combine import WriteCombiner
+from rltrain_service.db.faults import sqlite_lock_timeout
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
 
 T = TypeVar("T")
@@ -50,6 +53,11 @@ SQLITE_POOL_SIZE = 40
 INLINE_READ_BUSY_MS = 20
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
 APPENDED_EVENTS = "rltrain.appended_events"
+
+
+class WriteWouldWait(Exception):
+    """``Database.transaction(wait=False)`` could not start at once: this process's writer turn or SQLite's
+    write lock is taken. Nothing was written; try again later."""
 
 
 class Database:
@@ -82,6 +90,7 @@ class Database:
         self._read = sessionmaker(self._read_engine, expire_on_commit=False)
         self._inline = threading.local()
         self._inline_engine: Engine | None = None
+        self._inline_write: sessionmaker[Session] | None = None
         self.combiner = WriteCombiner(self) if self.is_sqlite else None
         if self.is_sqlite:
             # A pool of its own: an inline read is synchronous, so one event loop uses one connection at a
@@ -91,6 +100,12 @@ class Database:
             _configure_sqlite(self._inline_engine, INLINE_READ_BUSY_MS)
             self._inline_read_engine = self._inline_engine.execution_options(**{_READ_OPTION: True})
             self._inline_read = sessionmaker(self._inline_read_engine, expire_on_commit=False)
+            self._inline_write = sessionmaker(self._inline_engine, expire_on_commit=False)
+
+    @property
+    def engines(self) -> tuple[Engine, ...]:
+        """Every engine this handle opens connections with: the main one, and on SQLite the inline one."""
+        return (self.engine,) if self._inline_engine is None else (self.engine, self._inline_engine)
 
     @property
     def reads_inline(self) -> bool:
@@ -119,11 +134,45 @@ class Database:
         return bool(getattr(self._inline, "on", False))
 
     @contextmanager
-    def write(self) -> Iterator[Session]:
-        """A session in a write transaction, committed on success and rolled back on error."""
+    def transaction(self, *, wait: bool = True) -> Iterator[None]:
+        """One write transaction for everything this thread writes within it: its ``write()`` and
+        ``write_combined()`` blocks are savepoints of it (an error rolls back that block's statements and
+        propagates), and it commits when the block ends, or rolls back when it raises.
+
+        ``wait=False`` (SQLite only, for the API's event loop, which must never block on a lock:
+        api/inline.py) never waits: it takes this process's writer turn and SQLite's write lock at once, on
+        a connection of its own, or raises ``WriteWouldWait`` having written nothing; within it reads are
+        inline reads (``inline_reads``)."""
+        if getattr(self._inline, "session", None) is not None:
+            raise RuntimeError("a transaction() inside another")
+        with self.write(wait=wait) as session:
+            self._inline.session = session
+            if not wait:
+                self._inline.on = True
+            try:
+                yield
+            finally:
+                self._inline.session, self._inline.on = None, False
+
+    @contextmanager
+    def write(self, *, wait: bool = True) -> Iterator[Session]:
+        """A session in a write transaction, committed on success and rolled back on error (within
+        ``transaction()``: a savepoint of its transaction). ``wait=False``: see ``transaction()``."""
+        shared = getattr(self._inline, "session", None)
+        if shared is not None:
+            with shared.begin_nested():
+                yield shared
+            return
         if self._reading_inline():
             raise RuntimeError("a write inside inline_reads(): a write may wait seconds for SQLite's lock")
-        with self._writers_take_turns(), self._write.begin() as session:
+        maker = self._write
+        if not wait:
+            if self._inline_write is None:
+                raise RuntimeError("a write that never waits is for SQLite only")
+            maker = self._inline_write
+        with self._writers_take_turns(wait), maker.begin() as session:
+            if not wait:
+                _begin_at_once(session)
             yield session
             appended = session.info.get(APPENDED_EVENTS)
             if appended and self.notifies:  # delivered by PostgreSQL when (and only if) this commits
@@ -136,6 +185,9 @@ class Database:
         """``work(session)`` in a write transaction, committed when this returns, as in ``write()``; on
         SQLite the transaction may be shared with other threads' works waiting at the same moment, one
         savepoint each (group commit: db/combine.py). For short writes under contention (a submission)."""
+        if getattr(self._inline, "session", None) is not None:  # in a transaction(): its lock is held already
+            with self.write() as session:
+                return work(session)
         if self._reading_inline():
             raise RuntimeError("a write inside inline_reads(): a write may wait seconds for SQLite's lock")
         if self.combiner is None:  # PostgreSQL: writers run side by side
@@ -144,10 +196,18 @@ class Database:
         return self.combiner.run(work)
 
     @contextmanager
-    def _writers_take_turns(self) -> Iterator[None]:
+    def _writers_take_turns(self, wait: bool = True) -> Iterator[None]:
         turn = self._writer_turn
         if turn is None:
             yield
+            return
+        if not wait:
+            if not turn.acquire(blocking=False):
+                raise WriteWouldWait("this process's writer turn is taken")
+            try:
+                yield
+            finally:
+                turn.release()
             return
         outermost = getattr(_WRITE_DEADLINE, "at", None) is None
         if outermost:  # the wait for the turn and then for SQLite's lock together take at most lock_timeout
@@ -155,7 +215,7 @@ class Database:
         try:
             if not turn.acquire(timeout=self.lock_timeout):
                 # what BEGIN IMMEDIATE raises when another process holds the lock as long: a transient fault
-                raise OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked"))
+                raise sqlite_lock_timeout()
             try:
                 yield
             finally:
@@ -239,6 +299,20 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
             deadline = getattr(_WRITE_DEADLINE, "at", None)  # set by Database.write: what its turn left
             timeout = busy_timeout_ms / 1000 if deadline is None else max(deadline - time.monotonic(), 0.0)
             take_write_lock(connection.connection.driver_connection, timeout, restore_ms=busy_timeout_ms)
+
+
+def _begin_at_once(session: Session) -> None:
+    """Start ``session``'s write transaction with one try of ``BEGIN IMMEDIATE``: WriteWouldWait if another
+    connection holds SQLite's write lock."""
+    _WRITE_DEADLINE.at = time.monotonic()  # what _on_begin reads: no time left, so one try
+    try:
+        session.connection()
+    except OperationalError as exc:
+        if "locked" in str(exc.orig).lower():
+            raise WriteWouldWait("SQLite's write lock is taken") from None
+        raise
+    finally:
+        _WRITE_DEADLINE.at = None
 
 
 def take_write_lock(raw: Any, timeout: float, restore_ms: int | None = None) -> None:

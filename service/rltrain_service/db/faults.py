@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import sqlite3
 import threading
 import time
 from collections.abc import Callable
@@ -21,6 +22,13 @@ from sqlalchemy import exc as sa_exc
 log = logging.getLogger("rltrain.db")
 
 T = TypeVar("T")
+
+def sqlite_lock_timeout() -> sa_exc.OperationalError:
+    """What ``BEGIN IMMEDIATE`` raises when another writer holds SQLite's lock past the timeout: raised as
+    well by the waits in front of it (this process's writer turn, group commit, the event loop's inline
+    write), so every caller meets one transient fault however its wait ended."""
+    return sa_exc.OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked"))
+
 
 # SQLite's messages for the faults that clear by themselves, and how to say each in public.
 _SQLITE_TRANSIENT = {

@@ -7,11 +7,10 @@ from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from rltrain_service.api.deps import DatabaseDep, PrincipalDep, SettingsDep
-from rltrain_service.api.inline import read_in_loop
+from rltrain_service.api.inline import read_in_loop, write_in_loop
 from rltrain_service.api.openapi import WITH_BODY, errors
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Event
@@ -43,15 +42,14 @@ async def create_job(
 ) -> dict[str, Any]:
     """Validate and queue a training job. With an ``Idempotency-Key`` header, a retried request returns
     the job the first one created instead of creating another."""
-    # The submission runs in a thread (it writes); the response is checked and encoded here in the loop. A
-    # plain ``def`` route would hand the response to a second thread for that (FastAPI validates a sync
-    # route's return value in the thread pool): under load each hand-off waits for the loop and the GIL.
-    return await run_in_threadpool(_submit, spec, db, settings, principal.user, request, response, idempotency_key)
+    # On SQLite all of it runs in the event loop, its write too (api/inline.py): under load each hand-off to
+    # a thread, and each SQLite call in one, waited for the loop and the GIL.
+    return await _submit(spec, db, settings, principal.user, request, response, idempotency_key)
 
 
 @router.post("/{job_id}/clone", status_code=201, response_model=JobPublic,
              responses={**WITH_BODY, **errors(404, 409, 429)})
-def clone_job(
+async def clone_job(
     job_id: str, overrides: JobOverrides, db: DatabaseDep, settings: SettingsDep,
     principal: PrincipalDep, request: Request, response: Response,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
@@ -59,29 +57,29 @@ def clone_job(
     """A new job from this one's resolved spec, with overrides (any JobCreate field but agent and env):
     ``hyperparameters``, ``env_kwargs``, ``eval`` and ``checkpoint`` merge key by key; without a ``seed``
     the clone keeps the original's, and so trains the same way."""
-    original = store.get_job(db, job_id, principal.user)
+    original = await read_in_loop(db, store.get_job, db, job_id, principal.user)
     body = cloned_request(original.spec, overrides.model_dump(mode="json", exclude_unset=True))
     try:
         spec = JobCreate.model_validate(body)
     except ValidationError as exc:
         raise describe_pydantic_errors(exc.errors(), []) from None
-    return _submit(spec, db, settings, principal.user, request, response, idempotency_key)
+    return await _submit(spec, db, settings, principal.user, request, response, idempotency_key)
 
 
-def _submit(spec: JobCreate, db: Database, settings: Settings, user: str, request: Request, response: Response,
-            idempotency_key: str | None) -> dict[str, Any]:
+async def _submit(spec: JobCreate, db: Database, settings: Settings, user: str, request: Request,
+                  response: Response, idempotency_key: str | None) -> dict[str, Any]:
     if idempotency_key is not None:
-        existing = store.find_idempotent(db, user, idempotency_key, spec)
+        existing = await read_in_loop(db, store.find_idempotent, db, user, idempotency_key, spec)
         if existing is not None:
             response.headers["Location"] = f"/api/v1/jobs/{existing.id}"
             response.headers["Idempotent-Replayed"] = "true"
             return job_public(existing, settings.stale_after_seconds)
     resolved = resolve_job(spec, settings)
-    check_placeable(db, resolved)
+    await read_in_loop(db, check_placeable, db, resolved)
     with request.app.state.submission_limiter.admit(user) as slot:
-        job, created = store.create_job(db, spec, resolved, owner=user,
-                                        idempotency_key=idempotency_key,
-                                        max_active=settings.max_active_jobs_per_user)
+        job, created = await write_in_loop(db, store.create_job, db, spec, resolved, owner=user,
+                                           idempotency_key=idempotency_key,
+                                           max_active=settings.max_active_jobs_per_user)
         if not created:
             slot.give_back()  # a concurrent request with the same key created it
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"

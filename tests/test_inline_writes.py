@@ -1,0 +1,224 @@
+"""The API's writes in the event loop (api/inline.py: ``write_in_loop``; db/engine.py: ``transaction``):
+the same rows and events as the plain thread path, waits for a lock asleep in the loop, the lock timeout's
+transient fault when it stays taken, and an error that rolls back everything the write did."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Mapping
+
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
+
+from rltrain_service.api.inline import write_in_loop
+from rltrain_service.db.engine import Database, WriteWouldWait
+from rltrain_service.db.faults import is_transient
+from rltrain_service.db.migrate import upgrade_to_head
+from rltrain_service.db.models import Event, Job
+from rltrain_service.jobs import store
+from rltrain_service.jobs.resolve import resolve_job
+from rltrain_service.settings import Settings
+from rltrain_service.spec import JobCreate
+from tests.factories import gridworld_spec
+
+
+def _request(tmp_path, **overrides):
+    request = JobCreate.model_validate(gridworld_spec(**overrides))
+    return request, resolve_job(request, Settings(data_dir=tmp_path))
+
+
+def _stored(db: Database, job_id: str) -> tuple[dict, list[tuple[int, str, dict]]]:
+    with db.read() as session:
+        job = session.scalar(select(Job).where(Job.id == job_id))
+        assert job is not None
+        events = session.execute(select(Event.seq, Event.type, Event.data).where(Event.job_id == job_id)
+                                 .order_by(Event.seq)).all()
+        row = {column: getattr(job, column) for column in ("status", "owner", "agent", "env", "priority", "spec",
+                                                            "idempotency_key", "last_seq")}
+    return row, [(seq, kind, data) for seq, kind, data in events]
+
+
+@pytest.fixture
+def signalled_db(database_url) -> Iterator[tuple[Database, list[Mapping[str, int]]]]:
+    signals: list[Mapping[str, int]] = []
+    database = Database(database_url, on_commit=signals.append)
+    yield database, signals
+    database.dispose()
+
+
+def test_a_write_in_the_loop_stores_what_the_thread_path_stores(tmp_path, signalled_db):
+    """``store.create_job`` through ``write_in_loop`` and called plainly: the same job row, the same first
+    event, and the same commit signal (on PostgreSQL both take the thread path)."""
+    db, signals = signalled_db
+    request, resolved = _request(tmp_path)
+    inline, created = asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin",
+                                                idempotency_key="k1", max_active=10))
+    assert created
+    plain, _ = store.create_job(db, request, resolved, owner="erin", idempotency_key="k2", max_active=10)
+    (inline_row, inline_events), (plain_row, plain_events) = _stored(db, inline.id), _stored(db, plain.id)
+    assert {**inline_row, "idempotency_key": None} == {**plain_row, "idempotency_key": None}
+    assert inline_row["idempotency_key"] == "k1" and inline_row["status"] == "queued"
+    assert inline_events == plain_events and inline_events[0][:2] == (1, "status")
+    if db.is_sqlite:  # PostgreSQL tells the API by NOTIFY inside the transaction, not by on_commit
+        assert signals == [{inline.id: 1}, {plain.id: 1}]
+
+
+def test_a_failed_write_in_the_loop_leaves_nothing_and_the_next_one_lands(tmp_path, signalled_db):
+    """An exception inside the write rolls back all of it (statements already run included), nothing is
+    announced, and the connection it used is fine for the next write."""
+    db, signals = signalled_db
+    request, resolved = _request(tmp_path)
+
+    def create_then_fail() -> None:
+        store.create_job(db, request, resolved, owner="erin")
+        raise ValueError("refused after writing")
+
+    with pytest.raises(ValueError, match="refused after writing"):
+        asyncio.run(write_in_loop(db, create_then_fail))
+    with db.read() as session:
+        assert session.scalar(select(func.count()).select_from(Job)) == 0
+    assert signals == []
+    job, _ = asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+    assert _stored(db, job.id)[0]["status"] == "queued"
+
+
+def test_a_refused_write_inside_keeps_the_others_of_the_same_transaction(tmp_path, signalled_db):
+    """Each ``db.write()`` inside an inline write is its own savepoint: the active-job limit refusing the
+    second submission (429) rolls back only that one, as it does on the plain path."""
+    from rltrain_service.errors import RateLimited
+
+    db, _ = signalled_db
+    request, resolved = _request(tmp_path)
+
+    def two_submissions() -> tuple[str, str]:
+        first, _ = store.create_job(db, request, resolved, owner="erin", max_active=1)
+        try:
+            store.create_job(db, request, resolved, owner="erin", max_active=1)
+        except RateLimited as refused:
+            return first.id, type(refused).__name__
+        return first.id, "accepted"
+
+    first_id, second = asyncio.run(write_in_loop(db, two_submissions))
+    assert second == "RateLimited"
+    with db.read() as session:
+        assert session.scalars(select(Job.id)).all() == [first_id]
+
+
+def _sqlite_db(tmp_path, lock_timeout: float = 10.0) -> tuple[str, Database]:
+    url = f"sqlite:///{tmp_path / 'rltrain.db'}"
+    upgrade_to_head(url)
+    return url, Database(url, lock_timeout=lock_timeout)
+
+
+def _hold_write_lock(url: str) -> sqlite3.Connection:
+    holder = sqlite3.connect(make_url(url).database, isolation_level=None, check_same_thread=False)
+    holder.execute("BEGIN IMMEDIATE")
+    return holder
+
+
+async def _with_ticker(work) -> tuple[object, float, float]:
+    """``await work``, and meanwhile how long the loop's longest gap between 10 ms ticks was."""
+    gaps: list[float] = []
+    stop = asyncio.Event()
+
+    async def ticker() -> None:
+        last = time.perf_counter()
+        while not stop.is_set():
+            await asyncio.sleep(0.01)
+            now = time.perf_counter()
+            gaps.append(now - last)
+            last = now
+
+    ticking = asyncio.create_task(ticker())
+    started = time.perf_counter()
+    try:
+        result = await work
+    finally:
+        waited = time.perf_counter() - started
+        stop.set()
+        await ticking
+    return result, waited, max(gaps, default=0.0)
+
+
+def test_a_sqlite_write_waits_for_another_process_lock_asleep_in_the_loop(tmp_path):
+    """Another connection holds SQLite's write lock for 0.5 s: the loop keeps running while the write
+    waits, and the write lands once the lock is given back."""
+    url, db = _sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    threading.Timer(0.5, holder.rollback).start()
+    request, resolved = _request(tmp_path)
+    try:
+        (job, created), waited, gap = asyncio.run(_with_ticker(
+            write_in_loop(db, store.create_job, db, request, resolved, owner="erin")))
+        assert created and waited >= 0.45, f"it did not wait for the lock ({waited:.3f} s)"
+        assert gap < 0.2, f"the event loop stalled {gap:.3f} s"
+        assert _stored(db, job.id)[0]["status"] == "queued"
+    finally:
+        holder.close()
+        db.dispose()
+
+
+def test_a_sqlite_write_waits_for_this_process_writer_turn_asleep_in_the_loop(tmp_path):
+    """A thread of the same process is inside ``db.write()`` (it holds the writer turn) for 0.3 s."""
+    _, db = _sqlite_db(tmp_path)
+    request, resolved = _request(tmp_path)
+    inside = threading.Event()
+
+    def slow_writer() -> None:
+        with db.write():
+            inside.set()
+            time.sleep(0.3)
+
+    thread = threading.Thread(target=slow_writer)
+    thread.start()
+    inside.wait(5)
+    try:
+        (job, _), waited, gap = asyncio.run(_with_ticker(
+            write_in_loop(db, store.create_job, db, request, resolved, owner="erin")))
+        assert waited >= 0.2 and gap < 0.2
+        assert _stored(db, job.id)[0]["status"] == "queued"
+    finally:
+        thread.join(5)
+        db.dispose()
+
+
+def test_a_sqlite_lock_held_past_the_lock_timeout_is_the_transient_fault(tmp_path):
+    """The lock stays taken: after the database's lock timeout the write fails as a plain write does
+    ("database is locked", transient: the API answers 503), having written nothing."""
+    url, db = _sqlite_db(tmp_path, lock_timeout=0.3)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+    try:
+        with pytest.raises(OperationalError, match="database is locked") as failed:
+            asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+        assert is_transient(failed.value)
+        holder.rollback()
+        with db.read() as session:
+            assert session.scalar(select(func.count()).select_from(Job)) == 0
+    finally:
+        holder.close()
+        db.dispose()
+
+
+def test_a_transaction_that_must_not_wait_never_waits(tmp_path):
+    """``transaction(wait=False)`` itself: WriteWouldWait at once while another connection holds the lock."""
+    url, db = _sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    try:
+        started = time.perf_counter()
+        for _ in range(20):  # and again: a refused try leaves no connection stuck in a transaction
+            with pytest.raises(WriteWouldWait), db.transaction(wait=False):
+                pass
+        assert time.perf_counter() - started < 1.0
+        holder.rollback()
+        with db.transaction(wait=False):
+            job, _ = store.create_job(db, *_request(tmp_path), owner="erin")
+        assert _stored(db, job.id)[0]["status"] == "queued"
+    finally:
+        holder.close()
+        db.dispose()
