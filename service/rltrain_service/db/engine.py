@@ -26,18 +26,15 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from rltrain_service.db.combine import WriteCombiner
 from rltrain_service.db.faults import sqlite_lock_timeout
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
-
-T = TypeVar("T")
 
 _READ_OPTION = "rltrain_read_only"
 #: SQLite: when this thread's write must give up (its turn and SQLite's lock share one lock timeout).
@@ -91,7 +88,6 @@ class Database:
         self._inline = threading.local()
         self._inline_engine: Engine | None = None
         self._inline_write: sessionmaker[Session] | None = None
-        self.combiner = WriteCombiner(self) if self.is_sqlite else None
         if self.is_sqlite:
             # A pool of its own: an inline read is synchronous, so one event loop uses one connection at a
             # time, and a read that finds none free (several loops at once) fails at once like a locked one.
@@ -135,8 +131,8 @@ class Database:
 
     @contextmanager
     def transaction(self, *, wait: bool = True) -> Iterator[None]:
-        """One write transaction for everything this thread writes within it: its ``write()`` and
-        ``write_combined()`` blocks are savepoints of it (an error rolls back that block's statements and
+        """One write transaction for everything this thread writes within it: its ``write()`` blocks are
+        savepoints of it (an error rolls back that block's statements and
         propagates), and it commits when the block ends, or rolls back when it raises.
 
         ``wait=False`` (SQLite only, for the API's event loop, which must never block on a lock:
@@ -180,20 +176,6 @@ class Database:
                     session.execute(NOTIFY, {"line": encode_line(job_id, seq)})
         if appended and self.on_commit is not None:
             self.on_commit(appended)
-
-    def write_combined(self, work: Callable[[Session], T]) -> T:
-        """``work(session)`` in a write transaction, committed when this returns, as in ``write()``; on
-        SQLite the transaction may be shared with other threads' works waiting at the same moment, one
-        savepoint each (group commit: db/combine.py). For short writes under contention (a submission)."""
-        if getattr(self._inline, "session", None) is not None:  # in a transaction(): its lock is held already
-            with self.write() as session:
-                return work(session)
-        if self._reading_inline():
-            raise RuntimeError("a write inside inline_reads(): a write may wait seconds for SQLite's lock")
-        if self.combiner is None:  # PostgreSQL: writers run side by side
-            with self.write() as session:
-                return work(session)
-        return self.combiner.run(work)
 
     @contextmanager
     def _writers_take_turns(self, wait: bool = True) -> Iterator[None]:

@@ -25,8 +25,8 @@ T = TypeVar("T")
 
 def sqlite_lock_timeout() -> sa_exc.OperationalError:
     """What ``BEGIN IMMEDIATE`` raises when another writer holds SQLite's lock past the timeout: raised as
-    well by the waits in front of it (this process's writer turn, group commit, the event loop's inline
-    write), so every caller meets one transient fault however its wait ended."""
+    well by the waits in front of it (this process's writer turn, the event loop's inline write), so every
+    caller meets one transient fault however its wait ended."""
     return sa_exc.OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked"))
 
 

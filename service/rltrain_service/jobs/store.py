@@ -109,14 +109,10 @@ def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = 
     job = new_job_row(spec, owner=owner, idempotency_key=idempotency_key,
                       fingerprint_=fingerprint(request) if idempotency_key else None)
 
-    def insert(session: Session) -> None:
-        check_active_limit(session, owner, 1, max_active)
-        add_queued(session, job)
-
     try:
-        # Submissions arriving together share one transaction on SQLite (db/combine.py): under a burst, each
-        # one no longer waits for every one before it to take SQLite's lock and commit in turn.
-        db.write_combined(insert)
+        with db.write() as session:
+            check_active_limit(session, owner, 1, max_active)
+            add_queued(session, job)
     except IntegrityError:
         if idempotency_key is None:
             raise
