@@ -18,6 +18,7 @@ from rltrain_service.jobs.checkpoint_store import CheckpointStore
 from rltrain_service.jobs.events import NewEvent
 from rltrain_service.jobs.queue import Claim, NewCheckpoint, ProgressUpdate, record_progress, save_checkpoint
 from rltrain_service.jobs.status import StopReason
+from rltrain_service.worker import write_thread
 
 MAX_BATCH = 500
 
@@ -79,8 +80,10 @@ class JobHooks:
         return self.stop_reason is not None and self.stop_reason.checkpoints_first
 
     def _write(self, what: str, write: Callable[[], object]) -> None:
-        """One write transaction, retried through transient faults (each try writes the same batch)."""
-        retry_transient(write, what=f"job {self.claim.job_id}: {what}", budget_seconds=self.retry_seconds)
+        """One write transaction, retried through transient faults (each try writes the same batch), on
+        the process's write thread where it has one (worker/write_thread.py)."""
+        write_thread.run(lambda: retry_transient(write, what=f"job {self.claim.job_id}: {what}",
+                                                 budget_seconds=self.retry_seconds))
 
     def flush(self) -> None:
         """Write the buffered metrics, a waiting best checkpoint and the job's progress, in one transaction."""

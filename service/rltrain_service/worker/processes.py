@@ -75,6 +75,7 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
         os.environ.setdefault(variable, threads)
     import torch
 
+    from rltrain_service.worker import write_thread
     from rltrain_service.worker.runner import Worker
     from rltrain_service.worker.warmup import warm_up
 
@@ -83,7 +84,8 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     if settings.worker_nice and hasattr(os, "nice"):
         # Training takes every cycle it is given; the API beside it must answer in milliseconds. Below the
         # API's priority, workers still get every cycle the API leaves (docs/benchmarks.md: under load,
-        # GET p99 498 -> ... ms on 2 cores).
+        # GET p99 498 -> ... ms on 2 cores). Its database writes keep today's priority (worker/write_thread.py).
+        write_thread.start()
         os.nice(settings.worker_nice)
     torch.set_num_threads(settings.torch_threads)
     load_plugins(settings)
