@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import sqlite3
 import threading
-import time
 
 import pytest
 from fastapi.testclient import TestClient
@@ -20,6 +19,7 @@ from rltrain_service.db.engine import Database
 from rltrain_service.jobs import store
 from rltrain_service.settings import Settings
 from tests.factories import gridworld_spec
+from tests.loop_watch import with_ticker
 
 API = "/api/v1"
 
@@ -77,25 +77,9 @@ def test_a_locked_sqlite_read_waits_in_a_thread_not_in_the_loop(tmp_path):
     holder.execute("UPDATE jobs SET priority = priority")
 
     async def main() -> tuple[str, float]:
-        gaps: list[float] = []
-        stop = asyncio.Event()
-
-        async def ticker() -> None:
-            last = time.perf_counter()
-            while not stop.is_set():
-                await asyncio.sleep(0.01)
-                now = time.perf_counter()
-                gaps.append(now - last)
-                last = now
-
-        ticking = asyncio.create_task(ticker())
         threading.Timer(0.5, holder.close).start()  # closing the connection gives its lock up
-        started = time.perf_counter()
-        read = await read_in_loop(db, store.get_job, db, job.id, "erin")
-        waited = time.perf_counter() - started
-        stop.set()
-        await ticking
-        assert max(gaps) < 0.2, f"the event loop stalled {max(gaps):.3f} s"
+        read, waited, gap = await with_ticker(read_in_loop(db, store.get_job, db, job.id, "erin"))
+        assert gap < 0.2, f"the event loop stalled {gap:.3f} s"
         return read.id, waited
 
     try:

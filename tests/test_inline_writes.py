@@ -25,6 +25,7 @@ from rltrain_service.jobs.resolve import resolve_job
 from rltrain_service.settings import Settings
 from rltrain_service.spec import JobCreate
 from tests.factories import gridworld_spec
+from tests.loop_watch import with_ticker
 
 
 def _request(tmp_path, **overrides):
@@ -121,30 +122,6 @@ def _hold_write_lock(url: str) -> sqlite3.Connection:
     return holder
 
 
-async def _with_ticker(work) -> tuple[object, float, float]:
-    """``await work``, and meanwhile how long the loop's longest gap between 10 ms ticks was."""
-    gaps: list[float] = []
-    stop = asyncio.Event()
-
-    async def ticker() -> None:
-        last = time.perf_counter()
-        while not stop.is_set():
-            await asyncio.sleep(0.01)
-            now = time.perf_counter()
-            gaps.append(now - last)
-            last = now
-
-    ticking = asyncio.create_task(ticker())
-    started = time.perf_counter()
-    try:
-        result = await work
-    finally:
-        waited = time.perf_counter() - started
-        stop.set()
-        await ticking
-    return result, waited, max(gaps, default=0.0)
-
-
 def test_a_sqlite_write_waits_for_another_process_lock_asleep_in_the_loop(tmp_path):
     """Another connection holds SQLite's write lock for 0.5 s: the loop keeps running while the write
     waits, and the write lands once the lock is given back."""
@@ -153,7 +130,7 @@ def test_a_sqlite_write_waits_for_another_process_lock_asleep_in_the_loop(tmp_pa
     threading.Timer(0.5, holder.rollback).start()
     request, resolved = _request(tmp_path)
     try:
-        (job, created), waited, gap = asyncio.run(_with_ticker(
+        (job, created), waited, gap = asyncio.run(with_ticker(
             write_in_loop(db, store.create_job, db, request, resolved, owner="erin")))
         assert created and waited >= 0.45, f"it did not wait for the lock ({waited:.3f} s)"
         assert gap < 0.2, f"the event loop stalled {gap:.3f} s"
@@ -178,7 +155,7 @@ def test_a_sqlite_write_waits_for_this_process_writer_turn_asleep_in_the_loop(tm
     thread.start()
     inside.wait(5)
     try:
-        (job, _), waited, gap = asyncio.run(_with_ticker(
+        (job, _), waited, gap = asyncio.run(with_ticker(
             write_in_loop(db, store.create_job, db, request, resolved, owner="erin")))
         assert waited >= 0.2 and gap < 0.2
         assert _stored(db, job.id)[0]["status"] == "queued"
