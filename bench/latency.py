@@ -29,7 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import datetime
 
@@ -111,7 +111,7 @@ def one_job(http: httpx.Client, seed: int) -> float:
     return max(received) - finished
 
 
-def postgres_schema_url(base: str) -> tuple[str, object]:
+def postgres_schema_url(base: str) -> tuple[str, Callable[[], None]]:
     from sqlalchemy import create_engine, text
 
     schema = f"bench_{secrets.token_hex(4)}"
@@ -150,7 +150,7 @@ def main() -> None:
                   f"(all: {', '.join(f'{x:.0f}' for x in lags)})", flush=True)
     finally:
         if drop is not None:
-            drop()  # type: ignore[operator]
+            drop()
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50] [--pace S]
-[--training 2] [--http httpx|aiohttp]``.
+[--training 2] [--http httpx|aiohttp] [--postgres URL]``.
 
-One ``rltrain serve`` with 2 workers on a fresh SQLite file. Idle: one client, nothing training, GET
+One ``rltrain serve`` with 2 workers on a fresh SQLite file (``--postgres URL``: on a fresh schema of that
+PostgreSQL database instead). Idle: one client, nothing training, GET
 /jobs/{id} and POST /jobs one after another. Loaded: ``--training`` workers (both by default) training a
 long PPO job, ``--sockets`` WebSockets following those jobs, and ``--clients`` clients submitting
 ``--jobs`` jobs between them, each reading its job back 3 times after every submission. Prints p50 /
@@ -33,6 +34,7 @@ import httpx
 from websockets.asyncio.client import connect
 
 from bench.common import machine
+from bench.latency import postgres_schema_url
 from bench.service import AUTH, _cpu_seconds, running_service
 
 LONG_JOB = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 5_000_000, "seed": 0,
@@ -223,18 +225,27 @@ def main() -> None:
                         help="long PPO jobs the 2 workers train meanwhile (0: none, and no sockets either)")
     parser.add_argument("--http", choices=sorted(CLIENTS), default="httpx",
                         help="the clients' HTTP library (their CPU comes out of the service's 2 cores)")
+    parser.add_argument("--postgres", default="",
+                        help="a PostgreSQL database URL to make a fresh schema in and serve from (default: SQLite)")
     args = parser.parse_args()
+    database_url, drop = postgres_schema_url(args.postgres) if args.postgres else (None, None)
     env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000"}
-    with running_service(workers=2, extra_env=env) as service:  # a worker with no long job trains small ones
-        pids = {"api": [service.api_pid], "workers": service.worker_pids}
-        results = asyncio.run(measure(service.url, args, pids))
+    try:
+        # A worker with no long job trains small ones.
+        with running_service(workers=2, extra_env=env, database_url=database_url) as service:
+            pids = {"api": [service.api_pid], "workers": service.worker_pids}
+            results = asyncio.run(measure(service.url, args, pids))
+    finally:
+        if drop is not None:
+            drop()
     load = "as fast as answered (closed loop)"
     if args.pace:
         offered = args.clients * 4 / args.pace
         load = f"each starting a round every {args.pace:g} s (open loop, {offered:.0f} requests/s offered)"
     print(f"API latency, ms, on {machine()}: 1 client idle; then {args.clients} clients submitting {args.jobs} jobs "
           f"(each read back 3 times) {load}, {args.sockets if args.training else 0} sockets following, "
-          f"{args.training} of 2 workers training a long job; clients on {args.http}")
+          f"{args.training} of 2 workers training a long job; clients on {args.http}; "
+          f"database {'PostgreSQL' if args.postgres else 'SQLite'}")
     print("| phase | request | n | p50 | p95 | p99 | mean | server p50 | server p99 |")
     print("|---|---|---|---|---|---|---|---|---|")
     for phase, kinds in results.items():

@@ -144,7 +144,7 @@ def main() -> None:
                 with service(url, claimer) as http:
                     results[name] = measure(http, args.jobs, args.repeats, args.ppo_steps)
         finally:
-            drop()  # type: ignore[operator]
+            drop()
         r = results[name]
         print(f"{name:18s} {r['jobs_per_hour']:8.0f} jobs/h   submit->running p50 {r['start_p50'] * 1000:7.0f} ms "
               f"p99 {r['start_p99'] * 1000:7.0f} ms   PPO job {r['ppo_seconds']:6.2f} s", flush=True)

@@ -62,12 +62,16 @@ class RunningService:
 
 
 @contextmanager
-def running_service(workers: int = 1, extra_env: dict[str, str] | None = None) -> Iterator[RunningService]:
-    """``rltrain serve`` on a fresh SQLite file and a free port, with its worker warm."""
+def running_service(workers: int = 1, extra_env: dict[str, str] | None = None,
+                    database_url: str | None = None) -> Iterator[RunningService]:
+    """``rltrain serve`` on a fresh SQLite file (or ``database_url``, which should be empty) and a free port,
+    with its worker warm."""
     data_dir = tempfile.mkdtemp(prefix="rltrain-bench-")
     port = _free_port()
     env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_API_KEY": KEY, **(extra_env or {})}
     env.pop("RLTRAIN_DATABASE_URL", None)
+    if database_url:
+        env["RLTRAIN_DATABASE_URL"] = database_url
     proc = subprocess.Popen([sys.executable, "-m", "rltrain.cli", "serve", "--port", str(port), "--workers",
                              str(workers)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
