@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rltrain_service.agents.device import DeviceUnavailable, resolve_device
+from rltrain_service.agents.device import DeviceUnavailable, resolve_device, use_gpu_slot
 from rltrain_service.agents.registry import get_agent_class
 from rltrain_service.agents.trainer import TrainingRun, build_agent, run_training
 from rltrain_service.envs.catalog import make_env
@@ -45,7 +45,30 @@ def test_auto_and_cpu_resolve_to_the_cpu_without_a_gpu_request():
     assert resolve_device("cpu", 0) == torch.device("cpu")
     assert resolve_device("cpu", 1) == torch.device("cpu")  # asked for: the GPU is reserved, training is not on it
     assert resolve_device("auto", 0) == torch.device("cpu")
-    assert resolve_device("auto", 1) == (torch.device("cuda") if HAS_CUDA else torch.device("cpu"))
+    assert resolve_device("auto", 1) == (torch.device("cuda", 0) if HAS_CUDA else torch.device("cpu"))
+
+
+@pytest.fixture
+def two_gpus(monkeypatch):
+    """A worker that sees two CUDA devices: torch's answers faked at the edge (nothing is put on them)."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    yield
+    use_gpu_slot(0)
+
+
+def test_auto_and_cuda_mean_the_workers_home_gpu_by_its_slot(two_gpus):
+    assert resolve_device("auto", 1) == resolve_device("cuda", 1) == torch.device("cuda", 0)  # slot 0 by default
+    for slot, home in [(1, 1), (2, 0), (3, 1)]:
+        use_gpu_slot(slot)
+        assert resolve_device("auto", 0.5) == torch.device("cuda", home)
+        assert resolve_device("cuda", 1) == torch.device("cuda", home)
+        assert resolve_device("cuda:0", 1) == torch.device("cuda", 0)  # an index asked for is kept
+        assert resolve_device("auto", 0) == resolve_device("cpu", 1) == torch.device("cpu")
+    with pytest.raises(DeviceUnavailable, match=r"device 'cuda:2': this worker has 2 CUDA device\(s\)"):
+        resolve_device("cuda:2", 1)
+    with pytest.raises(ValueError, match="from 0"):
+        use_gpu_slot(-1)
 
 
 @pytest.mark.skipif(HAS_CUDA, reason="this worker has CUDA")
@@ -129,7 +152,7 @@ def test_every_neural_agent_trains_on_cuda(agent, env, steps):
         run.close()
     assert result.timesteps >= steps
     final = hooks.checkpoints[-1]
-    assert final["metadata"]["manifest"]["device"] == "cuda"
+    assert final["metadata"]["manifest"]["device"] == "cuda:0"
     assert all(torch.isfinite(torch.as_tensor(t)).all() for t in final["tensors"].values() if t.dtype.kind == "f")
 
 
@@ -139,7 +162,7 @@ def test_auto_with_a_gpu_request_trains_on_cuda_and_solves_cartpole():
     config = config.model_copy(update={"eval": config.eval.model_copy(update={"every_timesteps": 5_000})})
     hooks = RecordingHooks()
     result = run_training(config, hooks)
-    assert hooks.checkpoints[-1]["metadata"]["manifest"]["device"] == "cuda"
+    assert hooks.checkpoints[-1]["metadata"]["manifest"]["device"] == "cuda:0"
     assert result.best_eval_return is not None and result.best_eval_return >= 475
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 
 from rltrain_service.worker.processes import WorkerPool
@@ -22,7 +24,7 @@ def test_idle_workers_stop_at_once_when_asked(settings, db):
         started = time.monotonic()
         pool.stop(timeout=20)
         took = time.monotonic() - started
-    assert [p.exitcode for p in pool._processes] == [0, 0]  # they exited themselves, not killed
+    assert [p.exitcode for p in pool.processes] == [0, 0]  # they exited themselves, not killed
     assert took < 10
 
 
@@ -34,5 +36,26 @@ def test_a_worker_asked_to_stop_while_it_starts_exits_cleanly(settings):
     started = time.monotonic()
     pool.stop(timeout=20)
     took = time.monotonic() - started
-    assert [p.exitcode for p in pool._processes] == [0, 0]
+    assert [p.exitcode for p in pool.processes] == [0, 0]
     assert took < 15
+
+
+def test_a_replaced_worker_keeps_its_slot_and_so_its_gpu(settings):
+    # Slot i trains ``auto`` and ``cuda`` jobs on GPU i mod the GPUs it sees (agents/device.py): a
+    # replacement takes the dead worker's slot, so the pool stays spread over the GPUs.
+    pool = WorkerPool(settings.model_copy(update={"warm_up": False}), count=3)
+    pool.start()
+    try:
+        assert pool.slots == [0, 1, 2]
+        first = pool.processes
+        deadline = time.monotonic() + 30
+        while not all(p.pid for p in first) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        os.kill(first[1].pid, signal.SIGKILL)
+        while pool.processes[1] is first[1] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert pool.processes[1] is not first[1], "the supervisor did not replace the killed worker"
+        assert pool.processes[0] is first[0] and pool.processes[2] is first[2]
+        assert pool.slots == [0, 1, 2]
+    finally:
+        pool.stop(timeout=20)

@@ -13,6 +13,7 @@ import os
 import signal
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 from rltrain_service.settings import Settings, load_plugins
@@ -47,11 +48,12 @@ def watch_parent(parent_pid: int, shutdown: threading.Event, wakeup: Any) -> Non
 
 
 def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = None,
-                        parent_pid: int | None = None, ready: Any = None) -> None:
+                        parent_pid: int | None = None, ready: Any = None, gpu_slot: int = 0) -> None:
     """Entry point of one worker process. ``wakeup`` (a multiprocessing Event) is set when a job is
     queued, so an idle worker claims it at once instead of at its next poll. (Its commits tell the API
     by the database's own signal, event_signal.py.) ``ready`` is set once a SIGTERM would stop it
-    cleanly: before that, the signal's default action kills it."""
+    cleanly: before that, the signal's default action kills it. ``gpu_slot``: its place in its pool,
+    which picks the GPU its ``auto`` and ``cuda`` jobs train on (agents/device.py)."""
     shutdown = threading.Event()
 
     def request_shutdown(*_: object) -> None:
@@ -75,6 +77,7 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
         os.environ.setdefault(variable, threads)
     import torch
 
+    from rltrain_service.agents.device import use_gpu_slot
     from rltrain_service.worker import write_thread
     from rltrain_service.worker.runner import Worker
     from rltrain_service.worker.warmup import warm_up
@@ -88,6 +91,7 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
         write_thread.start()
         os.nice(settings.worker_nice)
     torch.set_num_threads(settings.torch_threads)
+    use_gpu_slot(gpu_slot)
     load_plugins(settings)
     if shutdown.is_set():  # asked to stop while starting: it holds no job yet
         return
@@ -107,59 +111,75 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     worker.run()
 
 
+@dataclass
+class _Member:
+    """One worker process of a pool."""
+
+    process: mp.process.BaseProcess
+    ready: Any  # a multiprocessing Event, set once a SIGTERM stops it cleanly
+    slot: int  # its place in the pool, kept by its replacement: which GPU it trains on (agents/device.py)
+
+
 class WorkerPool:
-    """N worker processes, supervised: one that exits while the pool runs is replaced."""
+    """N worker processes, supervised: one that exits while the pool runs is replaced, in its slot."""
 
     def __init__(self, settings: Settings, count: int):
         self.settings = settings
         self.count = count
         self._ctx = mp.get_context("spawn")
-        self._processes: list[mp.process.BaseProcess] = []
+        self._members: list[_Member] = []
         self._stopping = threading.Event()
         self._supervisor: threading.Thread | None = None
         self._started = 0
         self.wakeup = self._ctx.Event()  # set by the API when a job is queued
-        self._ready: dict[str, Any] = {}  # per process name: set once a SIGTERM stops it cleanly
 
-    def _spawn(self) -> mp.process.BaseProcess:
+    def _spawn(self, slot: int) -> _Member:
         self._started += 1
         name = f"worker-{self._started}"
-        self._ready[name] = ready = self._ctx.Event()
-        args = (self.settings.model_dump(mode="json"), name, self.wakeup, os.getpid(), ready)
+        ready = self._ctx.Event()
+        args = (self.settings.model_dump(mode="json"), name, self.wakeup, os.getpid(), ready, slot)
         process = self._ctx.Process(target=worker_process_main, args=args, name=name)
         process.start()
-        return process
+        return _Member(process, ready, slot)
 
     def start(self) -> None:
-        self._processes = [self._spawn() for _ in range(self.count)]
+        self._members = [self._spawn(slot) for slot in range(self.count)]
         self._supervisor = threading.Thread(target=self._supervise, daemon=True, name="worker-supervisor")
         self._supervisor.start()
 
     def _supervise(self) -> None:
         while not self._stopping.wait(1.0):
-            for i, process in enumerate(self._processes):
-                if not process.is_alive() and not self._stopping.is_set():
-                    log.warning("%s exited with code %s; starting a replacement", process.name, process.exitcode)
-                    self._ready.pop(process.name, None)
-                    self._processes[i] = self._spawn()
+            for i, member in enumerate(self._members):
+                if not member.process.is_alive() and not self._stopping.is_set():
+                    log.warning("%s exited with code %s; starting a replacement", member.process.name,
+                                member.process.exitcode)
+                    self._members[i] = self._spawn(member.slot)
+
+    @property
+    def processes(self) -> list[mp.process.BaseProcess]:
+        return [member.process for member in self._members]
+
+    @property
+    def slots(self) -> list[int]:
+        return [member.slot for member in self._members]
 
     @property
     def pids(self) -> list[int]:
-        return [p.pid for p in self._processes if p.pid is not None]
+        return [p.pid for p in self.processes if p.pid is not None]
 
     def stop(self, timeout: float = 25.0) -> None:
         """Ask every worker to stop (their running jobs go back to the queue) and wait for them."""
         self._stopping.set()
         deadline = time.monotonic() + timeout
-        for process in self._processes:
-            if process.is_alive() and process.pid:
+        members = list(self._members)  # (a replacement started as the stop began is among them)
+        for member in members:
+            if member.process.is_alive() and member.process.pid:
                 # One still starting (spawn, imports) is given until its handler is in place: the signal's
                 # default action would kill it rather than let it exit.
-                ready = self._ready.get(process.name)  # (a replacement started as the stop began: none)
-                if ready is not None:
-                    ready.wait(max(min(deadline - time.monotonic(), 5.0), 0.0))
-                process.terminate()
-        for process in self._processes:
+                member.ready.wait(max(min(deadline - time.monotonic(), 5.0), 0.0))
+                member.process.terminate()
+        for member in members:
+            process = member.process
             process.join(max(deadline - time.monotonic(), 0.1))
             if process.is_alive():
                 log.warning("%s did not stop in time; killing it", process.name)
