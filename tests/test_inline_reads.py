@@ -1,5 +1,6 @@
 """The API's reads in the event loop (api/inline.py): the same answers as the plain thread path, a fall back
-to a thread when SQLite is locked, and never a write."""
+to a thread when SQLite is locked, and never a write; on PostgreSQL, reads that leave the loop free while
+they wait for the server."""
 
 from __future__ import annotations
 
@@ -45,13 +46,15 @@ def _answers(settings: Settings, key: str) -> tuple[dict, int]:
 
 def test_reads_in_the_loop_answer_as_the_thread_path_does(tmp_path, database_url, monkeypatch):
     """GET /jobs/{id} with a stored key, a missing job and a bad key, and the job's events socket: the same
-    answers whichever path reads (on PostgreSQL both runs take the thread path)."""
+    answers whichever path reads: in the loop (SQLite's inline connections, PostgreSQL's asynchronous ones)
+    or in a thread."""
     settings = Settings(data_dir=tmp_path, database_url=database_url)
     db = Database(database_url)
     key = create_key(db, "erin")[1]
     db.dispose()
     inline, _ = _answers(settings, key)
     monkeypatch.setattr(Database, "reads_inline", property(lambda self: False))
+    monkeypatch.setattr(Database, "runs_in_loop", property(lambda self: False))
     threaded, _ = _answers(settings, key)
     assert inline == threaded
     assert inline["missing"]["error"]["code"] == "not_found" and inline["bad_key"]["error"]["code"] == "unauthorized"
@@ -105,3 +108,30 @@ def _request(tmp_path):
 
     request = JobCreate.model_validate(gridworld_spec())
     return request, resolve_job(request, Settings(data_dir=tmp_path))
+
+
+@pytest.mark.postgres
+def test_a_slow_postgres_read_leaves_the_loop_free_and_uses_no_thread():
+    """A read waiting 0.3 s for the server (``pg_sleep``) runs in the loop's own thread, and the loop keeps
+    ticking meanwhile: the statement is awaited on an asynchronous connection, not blocking the loop."""
+    from sqlalchemy import text
+
+    from tests.conftest import _postgres_schema_url
+
+    schemas = _postgres_schema_url()
+    db = Database(next(schemas))
+    loop_thread = threading.get_ident()
+
+    def slow_read() -> tuple[int, int]:
+        with db.read_connection() as connection:
+            connection.execute(text("SELECT pg_sleep(0.3)"))
+        with db.read() as session:
+            return threading.get_ident(), int(session.execute(text("SELECT 1")).scalar_one())
+
+    try:
+        (thread, one), waited, gap = asyncio.run(with_ticker(read_in_loop(db, slow_read)))
+        assert one == 1 and thread == loop_thread and waited >= 0.3
+        assert gap < 0.15, f"the event loop stalled {gap:.3f} s"
+    finally:
+        db.dispose()
+        schemas.close()

@@ -54,7 +54,7 @@ def signalled_db(database_url) -> Iterator[tuple[Database, list[Mapping[str, int
 
 def test_a_write_in_the_loop_stores_what_the_thread_path_stores(tmp_path, signalled_db):
     """``store.create_job`` through ``write_in_loop`` and called plainly: the same job row, the same first
-    event, and the same commit signal (on PostgreSQL both take the thread path)."""
+    event, and the same commit signal (on PostgreSQL the loop's write runs on its asynchronous connections)."""
     db, signals = signalled_db
     request, resolved = _request(tmp_path)
     inline, created = asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin",
@@ -199,3 +199,67 @@ def test_a_transaction_that_must_not_wait_never_waits(tmp_path):
     finally:
         holder.close()
         db.dispose()
+
+
+@pytest.fixture
+def postgres_db() -> Iterator[Database]:
+    """A Database on a fresh, migrated PostgreSQL schema."""
+    from tests.conftest import _postgres_schema_url
+
+    schemas = _postgres_schema_url()
+    url = next(schemas)
+    upgrade_to_head(url)
+    database = Database(url)
+    yield database
+    database.dispose()
+    schemas.close()
+
+
+@pytest.mark.postgres
+def test_postgres_writes_in_the_loop_interleave_each_in_its_own_transaction(tmp_path, postgres_db):
+    """On PostgreSQL the loop's writes run on asynchronous connections, in the loop's own thread, and
+    while one waits for the server the others go on: 24 submissions at once, each pausing inside its
+    transaction, every third failing after its insert. Each is its own transaction (the state that
+    makes it one is per task, not per thread): the 16 that succeed are stored with their first event,
+    the 8 that fail leave nothing, and the loop never stalls."""
+    from sqlalchemy import text
+
+    db = postgres_db
+    request, resolved = _request(tmp_path)
+    loop_thread = threading.get_ident()
+    threads: set[int] = set()
+
+    def submit(n: int) -> str:
+        threads.add(threading.get_ident())
+        job, _ = store.create_job(db, request, resolved, owner=f"user{n}")
+        with db.write() as session:  # a savepoint of the same transaction: it waits for the server
+            session.execute(text("SELECT pg_sleep(0.05)"))
+        if n % 3 == 0:
+            raise ValueError(f"submission {n} refused after writing")
+        return job.id
+
+    async def all_at_once() -> list[str | BaseException]:
+        return await asyncio.gather(*(write_in_loop(db, submit, n) for n in range(24)), return_exceptions=True)
+
+    outcomes, took, gap = asyncio.run(with_ticker(all_at_once()))
+    stored = [o for o in outcomes if isinstance(o, str)]
+    assert len(stored) == 16 and sum(isinstance(o, ValueError) for o in outcomes) == 8
+    assert threads == {loop_thread}, "a write ran in a thread"
+    assert took < 24 * 0.05, f"the writes did not overlap ({took:.2f} s)"
+    assert gap < 0.2, f"the event loop stalled {gap:.3f} s"
+    with db.read() as session:
+        assert sorted(session.scalars(select(Job.id)).all()) == sorted(stored)
+        assert session.scalar(select(func.count()).select_from(Event)) == 16
+    for job_id in stored:
+        assert _stored(db, job_id)[1][0][:2] == (1, "status")
+
+
+@pytest.mark.postgres
+def test_postgres_loop_connections_follow_a_new_event_loop(tmp_path, postgres_db):
+    """Asynchronous connections belong to the loop that opened them: the same Database used from a
+    second ``asyncio.run`` (a new loop) opens fresh ones and works."""
+    db = postgres_db
+    request, resolved = _request(tmp_path)
+    first, _ = asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+    second, _ = asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+    assert _stored(db, first.id)[0]["status"] == _stored(db, second.id)[0]["status"] == "queued"

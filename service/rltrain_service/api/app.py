@@ -54,6 +54,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
             await app.state.event_feed.close()
             await app.state.key_watch.close()
             await sweep_runner.close()
+            await app.state.db.close_loop_engine()
             app.state.db.dispose()
 
     app = FastAPI(title="rltrain", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,

@@ -7,8 +7,11 @@ condition, two GIL switches) costs the API more CPU than the read: a third of a 
 millisecond, so the loop runs it on a connection of its own (``Database.inline_reads``). A read that meets
 a lock (rare under WAL: another connection's exclusive lock, a recovery) fails after a few milliseconds
 and is run again in a thread, where it may wait as long as any read. On PostgreSQL every read is a round
-trip that may hang on the network: there it always goes to a thread, which is also the plain version of
-this function (tests/test_inline_reads.py holds the two equal).
+trip that may wait on the network, so the loop must not block on it: it runs on psycopg's asynchronous
+connections (``Database.run_in_loop``), each statement awaited while the loop serves other requests. In a
+thread instead, every round trip ended waiting to take the GIL back from the busy loop: a GET's own time
+was p50 24-29 ms under load against SQLite's 2 (docs/benchmarks.md, seventeenth session). The thread is
+the plain version of this function (tests/test_inline_reads.py holds them equal).
 
 A submission's write is as short (a few rows), but it may wait for SQLite's write lock, which a worker
 holds while it commits metrics, for as long as the lock timeout. In a thread that wait was cheap, but the
@@ -16,8 +19,9 @@ transaction was not: under load each of its SQLite calls gave up the GIL and wai
 to take it back from the busy loop: a POST's transaction took p50 23 / p90 115 ms (2 ms idle), and getting
 to its thread and back p50 50 ms more (docs/benchmarks.md, sixteenth session). ``write_in_loop`` runs the
 write in the loop on a connection of its own (``Database.transaction(wait=False)``) once the lock is free, and waits
-for it asleep in the loop between tries, so other requests run meanwhile. On PostgreSQL the write goes to a
-thread as before, which is also the plain version (tests/test_inline_writes.py holds the two equal).
+for it asleep in the loop between tries, so other requests run meanwhile. On PostgreSQL the write runs on
+the loop's asynchronous connections as the reads do, in one transaction; a thread running the same
+transaction is the plain version (tests/test_inline_writes.py holds them equal).
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ T = TypeVar("T")
 async def read_in_loop(db: Database, read: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
     """``read(*args, **kwargs)``: in the event loop on SQLite, else (or when it met a lock) in a thread.
     ``read`` must only read, and only a few rows: while it runs nothing else in the API does."""
+    if db.runs_in_loop:
+        return await db.run_in_loop(read, *args, **kwargs)
     if db.reads_inline:
         try:
             with db.inline_reads():
@@ -63,8 +69,11 @@ async def write_in_loop(db: Database, write: Callable[P, T], *args: P.args, **kw
     """``write(*args, **kwargs)`` in one write transaction (``write``'s own ``db.write()`` blocks are
     savepoints of it), committed when this returns: in the event loop on SQLite, waiting asleep for the
     writer turn and SQLite's lock, and failing as a plain write does ("database is locked", a transient
-    fault) when they stay taken for the database's lock timeout; in a thread on PostgreSQL. ``write`` must
-    be short (a few rows): while it runs nothing else in the API does."""
+    fault) when they stay taken for the database's lock timeout; on PostgreSQL on the loop's asynchronous
+    connections (``Database.run_in_loop``). ``write`` must be short (a few rows): on SQLite nothing else in
+    the API runs meanwhile."""
+    if db.runs_in_loop:
+        return await db.run_in_loop(functools.partial(_in_one_transaction, db, write, *args, **kwargs))
     if not db.reads_inline:
         return await run_in_threadpool(functools.partial(_in_one_transaction, db, write, *args, **kwargs))
     deadline = time.monotonic() + db.lock_timeout

@@ -18,6 +18,7 @@ SQLite's busy handler, does the waiting, asleep between tries.
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import os
 import sqlite3
@@ -25,13 +26,16 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.ext.asyncio import AsyncEngine, create_async_engine
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.util.concurrency import greenlet_spawn
 
 from rltrain_service.db.faults import sqlite_lock_timeout
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
@@ -50,6 +54,11 @@ SQLITE_POOL_SIZE = 40
 INLINE_READ_BUSY_MS = 20
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
 APPENDED_EVENTS = "rltrain.appended_events"
+#: PostgreSQL: connections the event loop's asynchronous engine keeps open (``Database.run_in_loop``).
+LOOP_POOL_SIZE = 10
+
+P = ParamSpec("P")
+T = TypeVar("T")
 
 
 class WriteWouldWait(Exception):
@@ -85,7 +94,25 @@ class Database:
         self._write = sessionmaker(self.engine, expire_on_commit=False)
         self._read_engine = self.engine.execution_options(**{_READ_OPTION: True})
         self._read = sessionmaker(self._read_engine, expire_on_commit=False)
-        self._inline = threading.local()
+        # Per context, not per thread: on PostgreSQL the event loop's requests share its thread and
+        # interleave (``run_in_loop``); elsewhere each thread has its own context, as it had its own
+        # thread-local before. Whether this context reads inline, the one transaction's session of
+        # ``transaction()``, and whether it runs on the loop's asynchronous engine:
+        self._reads_inline_on: ContextVar[bool] = ContextVar(f"rltrain.db.{id(self)}.inline", default=False)
+        self._shared_session: ContextVar[Session | None] = ContextVar(f"rltrain.db.{id(self)}.session",
+                                                                       default=None)
+        self._on_loop_engine: ContextVar[bool] = ContextVar(f"rltrain.db.{id(self)}.loop", default=False)
+        self._loop_engine: AsyncEngine | None = None
+        self._loop_engine_loop: asyncio.AbstractEventLoop | None = None
+        if not self.is_sqlite:
+            # The event loop's PostgreSQL connections: psycopg's asynchronous ones, driven through
+            # SQLAlchemy's asyncio extension, so that the loop's short reads and writes never need a
+            # thread (``run_in_loop``). Its sync_engine is a plain Engine for the same sessions.
+            self._loop_engine = create_async_engine(url, pool_pre_ping=True, pool_size=LOOP_POOL_SIZE)
+            loop_sync = self._loop_engine.sync_engine
+            self._loop_write = sessionmaker(loop_sync, expire_on_commit=False)
+            self._loop_read_engine = loop_sync.execution_options(**{_READ_OPTION: True})
+            self._loop_read = sessionmaker(self._loop_read_engine, expire_on_commit=False)
         self._inline_engine: Engine | None = None
         self._inline_write: sessionmaker[Session] | None = None
         if self.is_sqlite:
@@ -100,8 +127,51 @@ class Database:
 
     @property
     def engines(self) -> tuple[Engine, ...]:
-        """Every engine this handle opens connections with: the main one, and on SQLite the inline one."""
-        return (self.engine,) if self._inline_engine is None else (self.engine, self._inline_engine)
+        """Every engine this handle opens connections with: the main one, and the inline one on SQLite or
+        the event loop's (its sync_engine) on PostgreSQL."""
+        if self._inline_engine is not None:
+            return (self.engine, self._inline_engine)
+        if self._loop_engine is not None:
+            return (self.engine, self._loop_engine.sync_engine)
+        return (self.engine,)
+
+    @property
+    def runs_in_loop(self) -> bool:
+        """Whether ``run_in_loop`` is available (PostgreSQL, through its asynchronous driver)."""
+        return self._loop_engine is not None
+
+    async def run_in_loop(self, fn: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
+        """``fn(*args, **kwargs)`` in the running event loop, its ``read()``, ``write()`` and
+        ``transaction()`` on the loop's asynchronous PostgreSQL connections: each statement is awaited (the
+        loop serves other requests meanwhile) instead of run in a thread that must take the GIL back from
+        the loop after every round trip. PostgreSQL only (``runs_in_loop``).
+
+        ``fn`` is plain synchronous code: SQLAlchemy runs it in a greenlet that switches back to the loop
+        whenever a statement waits for the server (``AsyncConnection.run_sync`` does the same)."""
+        if self._loop_engine is None:
+            raise RuntimeError("run_in_loop is for PostgreSQL only")
+        loop = asyncio.get_running_loop()
+        if loop is not self._loop_engine_loop:
+            # Asynchronous connections belong to the loop that opened them: a new loop (a test's second
+            # asyncio.run) starts a fresh pool; the old loop's connections are dropped, not closed.
+            self._loop_engine.sync_engine.dispose(close=False)
+            self._loop_engine_loop = loop
+
+        def run() -> T:
+            # This greenlet shares the calling task's context, and no other task's.
+            token = self._on_loop_engine.set(True)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self._on_loop_engine.reset(token)
+
+        return await greenlet_spawn(run)
+
+    async def close_loop_engine(self) -> None:
+        """Close the event loop's PostgreSQL connections (from that loop, before it ends)."""
+        if self._loop_engine is not None and self._loop_engine_loop is asyncio.get_running_loop():
+            await self._loop_engine.dispose()
+            self._loop_engine_loop = None
 
     @property
     def reads_inline(self) -> bool:
@@ -120,14 +190,14 @@ class Database:
         if self._reading_inline():
             yield
             return
-        self._inline.on = True
+        token = self._reads_inline_on.set(True)
         try:
             yield
         finally:
-            self._inline.on = False
+            self._reads_inline_on.reset(token)
 
     def _reading_inline(self) -> bool:
-        return bool(getattr(self._inline, "on", False))
+        return self._reads_inline_on.get()
 
     @contextmanager
     def transaction(self, *, wait: bool = True) -> Iterator[None]:
@@ -139,29 +209,30 @@ class Database:
         api/inline.py) never waits: it takes this process's writer turn and SQLite's write lock at once, on
         a connection of its own, or raises ``WriteWouldWait`` having written nothing; within it reads are
         inline reads (``inline_reads``)."""
-        if getattr(self._inline, "session", None) is not None:
+        if self._shared_session.get() is not None:
             raise RuntimeError("a transaction() inside another")
         with self.write(wait=wait) as session:
-            self._inline.session = session
-            if not wait:
-                self._inline.on = True
+            shared = self._shared_session.set(session)
+            inline = self._reads_inline_on.set(True) if not wait else None
             try:
                 yield
             finally:
-                self._inline.session, self._inline.on = None, False
+                if inline is not None:
+                    self._reads_inline_on.reset(inline)
+                self._shared_session.reset(shared)
 
     @contextmanager
     def write(self, *, wait: bool = True) -> Iterator[Session]:
         """A session in a write transaction, committed on success and rolled back on error (within
         ``transaction()``: a savepoint of its transaction). ``wait=False``: see ``transaction()``."""
-        shared = getattr(self._inline, "session", None)
+        shared = self._shared_session.get()
         if shared is not None:
             with shared.begin_nested():
                 yield shared
             return
         if self._reading_inline():
             raise RuntimeError("a write inside inline_reads(): a write may wait seconds for SQLite's lock")
-        maker = self._write
+        maker = self._loop_write if self._on_loop_engine.get() else self._write
         if not wait:
             if self._inline_write is None:
                 raise RuntimeError("a write that never waits is for SQLite only")
@@ -209,21 +280,31 @@ class Database:
     @contextmanager
     def read(self) -> Iterator[Session]:
         """A session in a read-only transaction."""
-        maker = self._inline_read if self._reading_inline() else self._read
+        if self._reading_inline():
+            maker = self._inline_read
+        else:
+            maker = self._loop_read if self._on_loop_engine.get() else self._read
         with maker() as session, session.begin():
             yield session
 
     @contextmanager
     def read_connection(self) -> Iterator[Connection]:
         """A Core connection in a read-only transaction: for hot reads that need no ORM session."""
-        engine = self._inline_read_engine if self._reading_inline() else self._read_engine
+        if self._reading_inline():
+            engine = self._inline_read_engine
+        else:
+            engine = self._loop_read_engine if self._on_loop_engine.get() else self._read_engine
         with engine.connect() as connection, connection.begin():
             yield connection
 
     def dispose(self) -> None:
+        """Close the connections (the event loop's PostgreSQL ones are closed by ``close_loop_engine``
+        from their loop; any left are dropped here)."""
         self.engine.dispose()
         if self._inline_engine is not None:
             self._inline_engine.dispose()
+        if self._loop_engine is not None:
+            self._loop_engine.sync_engine.dispose(close=False)
         close = getattr(self.on_commit, "close", None)
         if close is not None:
             close()
