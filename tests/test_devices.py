@@ -8,6 +8,7 @@ GPU, and nothing else here needs one.
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -179,3 +180,32 @@ def test_ppo_gradients_on_cuda_equal_the_cpu_fast_path():
     gpu._minibatch_gradients_autograd(*(t.cuda() if torch.is_tensor(t) else t for t in batch))  # type: ignore[attr-defined]
     for c, g in zip(cpu.parameters, gpu.parameters, strict=True):  # type: ignore[attr-defined]
         torch.testing.assert_close(g.grad.cpu(), c.grad, rtol=1e-4, atol=1e-5)
+
+
+def test_a_cpu_agents_training_state_has_no_cuda_generator_and_ignores_one():
+    """The CUDA generator's state is saved only where the agent trains on a GPU, and a checkpoint that has
+    one (a GPU run's) resumes on the CPU with the CPU's generators restored and the CUDA one ignored."""
+    agent = build_agent(spec_for("ppo", "CartPole-v1", 1_000))
+    tensors, meta = agent.training_state()
+    assert "state.rng.cuda" not in tensors and "state.rng.torch" in tensors
+    from_gpu = {**tensors, "state.rng.cuda": np.zeros(16, dtype=np.uint8)}
+    torch.manual_seed(123)  # moved on, so a restore shows
+    restored = build_agent(spec_for("ppo", "CartPole-v1", 1_000))
+    restored.load_training_state(from_gpu, meta)
+    np.testing.assert_array_equal(torch.get_rng_state().numpy(), tensors["state.rng.torch"])
+
+
+@cuda
+def test_a_cuda_jobs_checkpoint_holds_the_gpus_generator_and_a_resume_restores_it():
+    config = spec_for("ppo", "CartPole-v1", 2_000, device="cuda", resources=Resources(num_gpus=1))
+    agent = build_agent(config)
+    torch.cuda.manual_seed(7)
+    torch.rand(3, device="cuda")
+    tensors, meta = agent.training_state()
+    saved = torch.cuda.get_rng_state(agent.device).numpy()
+    np.testing.assert_array_equal(tensors["state.rng.cuda"], saved)
+    expected = torch.rand(5, device="cuda").cpu()  # what the run would draw next
+    torch.cuda.manual_seed(99)
+    resumed = build_agent(config)
+    resumed.load_training_state(tensors, meta)
+    torch.testing.assert_close(torch.rand(5, device="cuda").cpu(), expected, rtol=0, atol=0)

@@ -192,7 +192,7 @@ class Agent(ABC):
         """
         from rltrain_service.agents.state import optimizer_state, rng_state
 
-        tensors, rng_meta = rng_state(self.rng, self.torch_generator)
+        tensors, rng_meta = rng_state(self.rng, self.torch_generator, self.device)
         meta: dict[str, Any] = {"rng": rng_meta}
         optimizer = getattr(self, "optimizer", None)
         if optimizer is not None:
@@ -204,7 +204,7 @@ class Agent(ABC):
         from rltrain_service.agents.state import load_optimizer_state, load_rng_state
 
         own = {k.removeprefix("state."): v for k, v in tensors.items() if k.startswith("state.")}
-        load_rng_state(self.rng, own, meta["rng"], self.torch_generator)
+        load_rng_state(self.rng, own, meta["rng"], self.torch_generator, self.device)
         if "optimizer" in meta:
             load_optimizer_state("optimizer", getattr(self, "optimizer"), own, meta["optimizer"])  # noqa: B009
 

@@ -43,18 +43,28 @@ def load_optimizer_state(prefix: str, optimizer: torch.optim.Optimizer, tensors:
 
 
 def rng_state(rng: np.random.Generator, torch_generator: torch.Generator | None = None,
-              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+              device: torch.device | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The numpy generator (JSON) and the torch generator the agent draws from (a byte tensor): torch's
-    global one, or ``torch_generator`` where it has its own (a packed seed, ``agents/packed.py``)."""
+    global one, or ``torch_generator`` where it has its own (a packed seed, ``agents/packed.py``). On a
+    CUDA ``device`` also that device's generator (``rng.cuda``): sampling from tensors on the GPU draws
+    from it, so without it a resumed GPU job would draw other numbers than the run it continues."""
     state = torch_generator.get_state() if torch_generator is not None else torch.get_rng_state()
-    return {"rng.torch": state.numpy().copy()}, {"numpy": rng.bit_generator.state}
+    tensors = {"rng.torch": state.numpy().copy()}
+    if device is not None and device.type == "cuda":
+        tensors["rng.cuda"] = torch.cuda.get_rng_state(device).numpy().copy()
+    return tensors, {"numpy": rng.bit_generator.state}
 
 
 def load_rng_state(rng: np.random.Generator, tensors: dict[str, np.ndarray], meta: dict[str, Any],
-                   torch_generator: torch.Generator | None = None) -> None:
+                   torch_generator: torch.Generator | None = None, device: torch.device | None = None) -> None:
+    """Restore what ``rng_state`` saved. A CUDA generator's state is restored on a CUDA ``device`` and
+    ignored elsewhere (an ``auto`` job that resumes on a worker without a GPU); a checkpoint from the CPU
+    leaves a GPU's generator as seeded."""
     rng.bit_generator.state = meta["numpy"]
     state = torch.from_numpy(np.array(tensors["rng.torch"], dtype=np.uint8))
     if torch_generator is not None:
         torch_generator.set_state(state)
     else:
         torch.set_rng_state(state)
+    if "rng.cuda" in tensors and device is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(torch.from_numpy(np.array(tensors["rng.cuda"], dtype=np.uint8)), device)
