@@ -140,6 +140,11 @@ def test_worker_processes_run_below_the_apis_cpu_priority(tmp_path):
 
         wait_until(lambda: [nice(w) for w in workers] == [10, 10], timeout=60)  # set as each starts up
         assert nice(server.proc.pid) == 0
+        # Each worker's database writes keep the first priority: its one write thread, started before the
+        # process lowered its own (worker/write_thread.py); every other thread of it runs at 10.
+        for worker in workers:
+            threads = [nice(int(task)) for task in os.listdir(f"/proc/{worker}/task")]
+            assert sorted(threads).count(0) == 1 and len(threads) > 1, threads
     finally:
         server.stop()
 
