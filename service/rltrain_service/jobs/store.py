@@ -123,10 +123,14 @@ def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = 
     return job, True
 
 
+# Every GET /jobs/{id} and events socket runs it: built once (building it cost a third of the read).
+_JOB_BY_ID = select(Job).where(Job.id == bindparam("job_id"))
+
+
 def get_job(db: Database, job_id: str, owner: str | None = None) -> Job:
     """The job, if it exists and (when ``owner`` is given) belongs to ``owner``; else NotFound."""
     with db.read() as session:
-        job = session.scalar(select(Job).where(Job.id == job_id))
+        job = session.scalar(_JOB_BY_ID, {"job_id": job_id})
     if job is None or (owner is not None and job.owner != owner):
         raise NotFound(f"job '{job_id}' not found")
     return job
