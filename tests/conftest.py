@@ -96,6 +96,18 @@ def db(settings) -> Iterator[Database]:
 
 
 @pytest.fixture
+def postgres_db() -> Iterator[Database]:
+    """A Database on a fresh, migrated PostgreSQL schema, for tests of PostgreSQL's own paths."""
+    schemas = _postgres_schema_url()
+    url = next(schemas)
+    upgrade_to_head(url)
+    database = Database(url)
+    yield database
+    database.dispose()
+    schemas.close()
+
+
+@pytest.fixture
 def app(settings):
     from rltrain_service.api.app import create_app
 

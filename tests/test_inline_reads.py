@@ -111,15 +111,12 @@ def _request(tmp_path):
 
 
 @pytest.mark.postgres
-def test_a_slow_postgres_read_leaves_the_loop_free_and_uses_no_thread():
+def test_a_slow_postgres_read_leaves_the_loop_free_and_uses_no_thread(postgres_db):
     """A read waiting 0.3 s for the server (``pg_sleep``) runs in the loop's own thread, and the loop keeps
     ticking meanwhile: the statement is awaited on an asynchronous connection, not blocking the loop."""
     from sqlalchemy import text
 
-    from tests.conftest import _postgres_schema_url
-
-    schemas = _postgres_schema_url()
-    db = Database(next(schemas))
+    db = postgres_db
     loop_thread = threading.get_ident()
 
     def slow_read() -> tuple[int, int]:
@@ -128,10 +125,6 @@ def test_a_slow_postgres_read_leaves_the_loop_free_and_uses_no_thread():
         with db.read() as session:
             return threading.get_ident(), int(session.execute(text("SELECT 1")).scalar_one())
 
-    try:
-        (thread, one), waited, gap = asyncio.run(with_ticker(read_in_loop(db, slow_read)))
-        assert one == 1 and thread == loop_thread and waited >= 0.3
-        assert gap < 0.15, f"the event loop stalled {gap:.3f} s"
-    finally:
-        db.dispose()
-        schemas.close()
+    (thread, one), waited, gap = asyncio.run(with_ticker(read_in_loop(db, slow_read)))
+    assert one == 1 and thread == loop_thread and waited >= 0.3
+    assert gap < 0.15, f"the event loop stalled {gap:.3f} s"

@@ -201,20 +201,6 @@ def test_a_transaction_that_must_not_wait_never_waits(tmp_path):
         db.dispose()
 
 
-@pytest.fixture
-def postgres_db() -> Iterator[Database]:
-    """A Database on a fresh, migrated PostgreSQL schema."""
-    from tests.conftest import _postgres_schema_url
-
-    schemas = _postgres_schema_url()
-    url = next(schemas)
-    upgrade_to_head(url)
-    database = Database(url)
-    yield database
-    database.dispose()
-    schemas.close()
-
-
 @pytest.mark.postgres
 def test_postgres_writes_in_the_loop_interleave_each_in_its_own_transaction(tmp_path, postgres_db):
     """On PostgreSQL the loop's writes run on asynchronous connections, in the loop's own thread, and

@@ -66,6 +66,16 @@ class WriteWouldWait(Exception):
     write lock is taken. Nothing was written; try again later."""
 
 
+class _Sessions:
+    """One engine's sessions: write transactions, and reads on the same engine marked read-only."""
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self.write = sessionmaker(engine, expire_on_commit=False)
+        self.read_engine = engine.execution_options(**{_READ_OPTION: True})
+        self.read = sessionmaker(self.read_engine, expire_on_commit=False)
+
+
 class Database:
     """Holds the engine; ``write()`` and ``read()`` give sessions inside one transaction.
 
@@ -91,9 +101,7 @@ class Database:
             _configure_sqlite(self.engine, int(lock_timeout * 1000))
         else:
             self.engine = create_engine(url, pool_pre_ping=True)
-        self._write = sessionmaker(self.engine, expire_on_commit=False)
-        self._read_engine = self.engine.execution_options(**{_READ_OPTION: True})
-        self._read = sessionmaker(self._read_engine, expire_on_commit=False)
+        self._main = _Sessions(self.engine)
         # Per context, not per thread: on PostgreSQL the event loop's requests share its thread and
         # interleave (``run_in_loop``); elsewhere each thread has its own context, as it had its own
         # thread-local before. Whether this context reads inline, the one transaction's session of
@@ -104,36 +112,27 @@ class Database:
         self._on_loop_engine: ContextVar[bool] = ContextVar(f"rltrain.db.{id(self)}.loop", default=False)
         self._loop_engine: AsyncEngine | None = None
         self._loop_engine_loop: asyncio.AbstractEventLoop | None = None
+        self._loop: _Sessions | None = None
         if not self.is_sqlite:
             # The event loop's PostgreSQL connections: psycopg's asynchronous ones, driven through
             # SQLAlchemy's asyncio extension, so that the loop's short reads and writes never need a
             # thread (``run_in_loop``). Its sync_engine is a plain Engine for the same sessions.
             self._loop_engine = create_async_engine(url, pool_pre_ping=True, pool_size=LOOP_POOL_SIZE)
-            loop_sync = self._loop_engine.sync_engine
-            self._loop_write = sessionmaker(loop_sync, expire_on_commit=False)
-            self._loop_read_engine = loop_sync.execution_options(**{_READ_OPTION: True})
-            self._loop_read = sessionmaker(self._loop_read_engine, expire_on_commit=False)
-        self._inline_engine: Engine | None = None
-        self._inline_write: sessionmaker[Session] | None = None
+            self._loop = _Sessions(self._loop_engine.sync_engine)
+        self._inline: _Sessions | None = None
         if self.is_sqlite:
             # A pool of its own: an inline read is synchronous, so one event loop uses one connection at a
             # time, and a read that finds none free (several loops at once) fails at once like a locked one.
-            self._inline_engine = create_engine(url, connect_args={"timeout": INLINE_READ_BUSY_MS / 1000},
-                                                pool_size=2, max_overflow=6, pool_timeout=0)
-            _configure_sqlite(self._inline_engine, INLINE_READ_BUSY_MS)
-            self._inline_read_engine = self._inline_engine.execution_options(**{_READ_OPTION: True})
-            self._inline_read = sessionmaker(self._inline_read_engine, expire_on_commit=False)
-            self._inline_write = sessionmaker(self._inline_engine, expire_on_commit=False)
+            inline_engine = create_engine(url, connect_args={"timeout": INLINE_READ_BUSY_MS / 1000},
+                                          pool_size=2, max_overflow=6, pool_timeout=0)
+            _configure_sqlite(inline_engine, INLINE_READ_BUSY_MS)
+            self._inline = _Sessions(inline_engine)
 
     @property
     def engines(self) -> tuple[Engine, ...]:
         """Every engine this handle opens connections with: the main one, and the inline one on SQLite or
         the event loop's (its sync_engine) on PostgreSQL."""
-        if self._inline_engine is not None:
-            return (self.engine, self._inline_engine)
-        if self._loop_engine is not None:
-            return (self.engine, self._loop_engine.sync_engine)
-        return (self.engine,)
+        return tuple(sessions.engine for sessions in (self._main, self._inline, self._loop) if sessions is not None)
 
     @property
     def runs_in_loop(self) -> bool:
@@ -176,7 +175,7 @@ class Database:
     @property
     def reads_inline(self) -> bool:
         """Whether ``inline_reads`` is available (SQLite: a read is a local file access, not a round trip)."""
-        return self._inline_engine is not None
+        return self._inline is not None
 
     @contextmanager
     def inline_reads(self) -> Iterator[None]:
@@ -232,11 +231,11 @@ class Database:
             return
         if self._reading_inline():
             raise RuntimeError("a write inside inline_reads(): a write may wait seconds for SQLite's lock")
-        maker = self._loop_write if self._on_loop_engine.get() else self._write
+        maker = self._loop.write if self._loop is not None and self._on_loop_engine.get() else self._main.write
         if not wait:
-            if self._inline_write is None:
+            if self._inline is None:
                 raise RuntimeError("a write that never waits is for SQLite only")
-            maker = self._inline_write
+            maker = self._inline.write
         with self._writers_take_turns(wait), maker.begin() as session:
             if not wait:
                 _begin_at_once(session)
@@ -280,29 +279,30 @@ class Database:
     @contextmanager
     def read(self) -> Iterator[Session]:
         """A session in a read-only transaction."""
-        if self._reading_inline():
-            maker = self._inline_read
-        else:
-            maker = self._loop_read if self._on_loop_engine.get() else self._read
-        with maker() as session, session.begin():
+        with self._for_reads().read() as session, session.begin():
             yield session
 
     @contextmanager
     def read_connection(self) -> Iterator[Connection]:
         """A Core connection in a read-only transaction: for hot reads that need no ORM session."""
-        if self._reading_inline():
-            engine = self._inline_read_engine
-        else:
-            engine = self._loop_read_engine if self._on_loop_engine.get() else self._read_engine
-        with engine.connect() as connection, connection.begin():
+        with self._for_reads().read_engine.connect() as connection, connection.begin():
             yield connection
+
+    def _for_reads(self) -> _Sessions:
+        """Where this context reads: the inline connections (SQLite, ``inline_reads``), the event loop's
+        asynchronous ones (PostgreSQL, ``run_in_loop``), or the main pool."""
+        if self._inline is not None and self._reading_inline():
+            return self._inline
+        if self._loop is not None and self._on_loop_engine.get():
+            return self._loop
+        return self._main
 
     def dispose(self) -> None:
         """Close the connections (the event loop's PostgreSQL ones are closed by ``close_loop_engine``
         from their loop; any left are dropped here)."""
         self.engine.dispose()
-        if self._inline_engine is not None:
-            self._inline_engine.dispose()
+        if self._inline is not None:
+            self._inline.engine.dispose()
         if self._loop_engine is not None:
             self._loop_engine.sync_engine.dispose(close=False)
         close = getattr(self.on_commit, "close", None)
