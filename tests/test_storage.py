@@ -29,9 +29,10 @@ from .factories import add_job
 
 def test_schema_comes_from_alembic_at_head(db):
     tables = set(inspect(db.engine).get_table_names())
-    assert {"jobs", "events", "metric_chunks", "checkpoints", "api_keys", "executors", "alembic_version"} <= tables
+    assert {"jobs", "events", "metric_chunks", "checkpoints", "api_keys", "executors", "submissions",
+            "alembic_version"} <= tables
     with db.read() as session:
-        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0011"
+        assert session.execute(text("select version_num from alembic_version")).scalar_one() == "0012"
     indexes = {index["name"] for index in inspect(db.engine).get_indexes("events")}
     assert {"ix_events_job_type_seq", "ix_events_job_type_kind_seq"} <= indexes
 

@@ -14,7 +14,6 @@ from rltrain_service.api.event_feed import EventFeed
 from rltrain_service.api.key_watch import KeyWatch
 from rltrain_service.api.openapi import COMMON, install_offline_docs, install_openapi, operation_id
 from rltrain_service.api.policy_cache import PolicyCache
-from rltrain_service.api.ratelimit import SubmissionLimiter
 from rltrain_service.api.routes import catalog, checkpoints, events, exports, groups, jobs, sweeps
 from rltrain_service.dashboard import install_dashboard
 from rltrain_service.db.engine import Database
@@ -63,7 +62,6 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
                               "Live events: `WS /api/v1/jobs/{id}/events?after=SEQ` (docs/architecture.md).")
     app.state.settings = settings
     app.state.on_job_queued = on_job_queued or (lambda: None)
-    app.state.submission_limiter = SubmissionLimiter(settings.max_submissions_per_minute)
     app.state.policy_cache = PolicyCache(settings.predict_cache_bytes)
     install_error_handlers(app)
 

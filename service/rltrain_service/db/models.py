@@ -289,6 +289,19 @@ class HealthProbe(Base):
     checked_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
 
 
+class Submission(Base):
+    """An accepted submission (a job, a group, a sweep) of the last minute: the per-minute budget every
+    API process counts against (jobs/budget.py). Rows older than the window go as new ones come."""
+
+    __tablename__ = "submissions"
+
+    pk: Mapped[int] = mapped_column(BigPK, primary_key=True, autoincrement=True)
+    owner: Mapped[str] = mapped_column(String(100))
+    at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+    __table_args__ = (Index("ix_submissions_owner_at", "owner", "at"),)
+
+
 class Executor(Base):
     """A claimer that is running (a local worker process, or the Ray executor's claimer) and the nodes it
     places jobs on, each ``{"node_id", "num_cpus", "num_gpus", "memory"}`` (totals); renewed while it
@@ -309,3 +322,4 @@ EVENTS = cast(Table, Event.__table__)
 CHECKPOINTS = cast(Table, Checkpoint.__table__)
 CHECKPOINT_BLOBS = cast(Table, CheckpointBlob.__table__)
 METRIC_CHUNKS = cast(Table, MetricChunk.__table__)
+SUBMISSIONS = cast(Table, Submission.__table__)

@@ -18,6 +18,7 @@ from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Group, Job, utcnow
 from rltrain_service.errors import Conflict, NotFound
 from rltrain_service.jobs import store as job_store
+from rltrain_service.jobs.budget import take_submission
 from rltrain_service.jobs.status import TERMINAL, JobStatus
 from rltrain_service.spec import GroupCreate, JobSpec
 
@@ -27,10 +28,11 @@ STATES = ("running", "queued", "paused", "finished")
 
 def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, owner: str,
                  idempotency_key: str | None = None, max_active: int | None = None,
+                 per_minute: int | None = None,
                  also: Callable[[Session, Group], None] | None = None) -> tuple[Group, list[Job], bool]:
     """Store the group and one queued job per resolved spec, all or nothing; returns (group, jobs, created).
-    The N jobs count as N against the owner's active-job limit. ``also`` writes more in the same
-    transaction (a sweep's trial row)."""
+    The N jobs count as N against the owner's active-job limit, the group as one submission against
+    ``per_minute``. ``also`` writes more in the same transaction (a sweep's trial row)."""
     if idempotency_key is not None:
         existing = find_idempotent(db, owner, idempotency_key, request)
         if existing is not None:
@@ -43,6 +45,7 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
     jobs = [job_store.new_job_row(spec, owner=owner) for spec in specs]
     try:
         with db.write() as session:
+            take_submission(session, owner, per_minute)
             job_store.check_active_limit(session, owner, len(specs), max_active)
             session.add(group)
             session.flush()

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
-from sqlalchemy import Select, bindparam, cast, exists, func, select, text
+from sqlalchemy import Select, bindparam, cast, exists, func, select
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -20,6 +20,7 @@ from rltrain.checkpoint import CheckpointFormatError
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint, Group, Job, Sweep, utcnow
 from rltrain_service.errors import Conflict, NotFound, RateLimited, ValidationFailed
+from rltrain_service.jobs.budget import owner_turn, take_submission
 from rltrain_service.jobs.checkpoint_store import CorruptCheckpoint, checkpoint_store, read_verified
 from rltrain_service.jobs.events import NewEvent, append_first_events
 from rltrain_service.jobs.status import JobStatus, change_status
@@ -84,9 +85,7 @@ def check_active_limit(session: Session, owner: str, adding: int, max_active: in
     (SQLite has one writer; PostgreSQL takes a per-owner lock), and a submission is one transaction, not two."""
     if max_active is None:
         return
-    if session.get_bind().dialect.name == "postgresql":
-        # Read committed would let two transactions count before either inserts: they take turns per owner.
-        session.execute(text("SELECT pg_advisory_xact_lock(hashtext(:key))"), {"key": f"rltrain.active_jobs:{owner}"})
+    owner_turn(session, owner)
     active = active_jobs(session, owner)
     if active + adding > max_active:
         what = "a job" if adding == 1 else f"{adding} jobs"
@@ -100,8 +99,10 @@ def add_queued(session: Session, job: Job) -> None:
 
 
 def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = "local",
-               idempotency_key: str | None = None, max_active: int | None = None) -> tuple[Job, bool]:
-    """Store a resolved job as queued, with its first status event; returns (job, created).
+               idempotency_key: str | None = None, max_active: int | None = None,
+               per_minute: int | None = None) -> tuple[Job, bool]:
+    """Store a resolved job as queued, with its first status event; returns (job, created). It counts
+    against ``owner``'s active jobs (``max_active``) and submissions per minute (``per_minute``).
 
     Two concurrent requests with one Idempotency-Key meet at the unique index: the loser gets the
     winner's job.
@@ -111,6 +112,7 @@ def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = 
 
     try:
         with db.write() as session:
+            take_submission(session, owner, per_minute)
             check_active_limit(session, owner, 1, max_active)
             add_queued(session, job)
     except IntegrityError:

@@ -14,6 +14,7 @@ from rltrain_service.db.models import Sweep, SweepTrial, utcnow
 from rltrain_service.errors import Conflict, NotFound
 from rltrain_service.groups import store as group_store
 from rltrain_service.jobs import store as job_store
+from rltrain_service.jobs.budget import take_submission
 from rltrain_service.jobs.status import TERMINAL
 from rltrain_service.spec import SweepCreate
 
@@ -21,9 +22,10 @@ RUNNING, FINISHED, CANCELLED = "running", "finished", "cancelled"
 
 
 def create_sweep(db: Database, request: SweepCreate, owner: str,
-                 idempotency_key: str | None = None) -> tuple[Sweep, bool]:
+                 idempotency_key: str | None = None, per_minute: int | None = None) -> tuple[Sweep, bool]:
     """Store a new running sweep; returns (sweep, created). A retry with the same Idempotency-Key gets the
-    sweep the first request created (409 if its body differs)."""
+    sweep the first request created (409 if its body differs). The sweep is one submission against
+    ``per_minute`` (its trials' groups are not)."""
     if idempotency_key is not None:
         existing = find_idempotent(db, owner, idempotency_key, request)
         if existing is not None:
@@ -33,6 +35,7 @@ def create_sweep(db: Database, request: SweepCreate, owner: str,
                   request_fingerprint=job_store.fingerprint(request) if idempotency_key else None)
     try:
         with db.write() as session:
+            take_submission(session, owner, per_minute)
             session.add(sweep)
     except IntegrityError:
         existing = find_idempotent(db, owner, idempotency_key, request) if idempotency_key else None

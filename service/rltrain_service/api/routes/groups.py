@@ -29,12 +29,9 @@ def create_group(
     limit one by one; the request is one submission against the per-minute budget."""
     specs = resolve_group(body, settings)
     check_placeable(db, specs[0], ["job"])
-    with request.app.state.submission_limiter.admit(principal.user) as slot:
-        group, jobs, created = store.create_group(db, body, specs, owner=principal.user,
-                                                  idempotency_key=idempotency_key,
-                                                  max_active=settings.max_active_jobs_per_user)
-        if not created:
-            slot.give_back()
+    group, jobs, created = store.create_group(db, body, specs, owner=principal.user, idempotency_key=idempotency_key,
+                                              max_active=settings.max_active_jobs_per_user,
+                                              per_minute=settings.max_submissions_per_minute)
     response.headers["Location"] = f"/api/v1/groups/{group.id}"
     if created:
         request.app.state.on_job_queued()

@@ -76,12 +76,9 @@ async def _submit(spec: JobCreate, db: Database, settings: Settings, user: str, 
             return job_public(existing, settings.stale_after_seconds)
     resolved = resolve_job(spec, settings)
     await read_in_loop(db, check_placeable, db, resolved)
-    with request.app.state.submission_limiter.admit(user) as slot:
-        job, created = await write_in_loop(db, store.create_job, db, spec, resolved, owner=user,
-                                           idempotency_key=idempotency_key,
-                                           max_active=settings.max_active_jobs_per_user)
-        if not created:
-            slot.give_back()  # a concurrent request with the same key created it
+    job, created = await write_in_loop(db, store.create_job, db, spec, resolved, owner=user,
+                                       idempotency_key=idempotency_key, max_active=settings.max_active_jobs_per_user,
+                                       per_minute=settings.max_submissions_per_minute)
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
     if created:
         request.app.state.on_job_queued()

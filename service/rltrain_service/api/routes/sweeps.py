@@ -34,10 +34,8 @@ def create_sweep(body: SweepCreate, db: DatabaseDep, settings: SettingsDep, prin
         raise ValidationFailed.at(["max_concurrent"], f"{body.max_concurrent} trials of {seeds} seeds at once pass "
                                                       f"the limit of {settings.max_active_jobs_per_user} active jobs "
                                                       "per user")
-    with request.app.state.submission_limiter.admit(principal.user) as slot:
-        sweep, created = store.create_sweep(db, body, principal.user, idempotency_key)
-        if not created:
-            slot.give_back()
+    sweep, created = store.create_sweep(db, body, principal.user, idempotency_key,
+                                        per_minute=settings.max_submissions_per_minute)
     response.headers["Location"] = f"/api/v1/sweeps/{sweep.id}"
     if not created:
         response.headers["Idempotent-Replayed"] = "true"
