@@ -225,15 +225,18 @@ def main() -> None:
                         help="long PPO jobs the 2 workers train meanwhile (0: none, and no sockets either)")
     parser.add_argument("--http", choices=sorted(CLIENTS), default="httpx",
                         help="the clients' HTTP library (their CPU comes out of the service's 2 cores)")
+    parser.add_argument("--api-processes", type=int, default=1,
+                        help="processes serve answers requests in (RLTRAIN_API_PROCESSES)")
     parser.add_argument("--postgres", default="",
                         help="a PostgreSQL database URL to make a fresh schema in and serve from (default: SQLite)")
     args = parser.parse_args()
     database_url, drop = postgres_schema_url(args.postgres) if args.postgres else (None, None)
-    env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000"}
+    env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000",
+           "RLTRAIN_API_PROCESSES": str(args.api_processes)}
     try:
         # A worker with no long job trains small ones.
         with running_service(workers=2, extra_env=env, database_url=database_url) as service:
-            pids = {"api": [service.api_pid], "workers": service.worker_pids}
+            pids = {"api": service.api_pids, "workers": service.worker_pids}
             results = asyncio.run(measure(service.url, args, pids))
     finally:
         if drop is not None:
@@ -245,7 +248,7 @@ def main() -> None:
     print(f"API latency, ms, on {machine()}: 1 client idle; then {args.clients} clients submitting {args.jobs} jobs "
           f"(each read back 3 times) {load}, {args.sockets if args.training else 0} sockets following, "
           f"{args.training} of 2 workers training a long job; clients on {args.http}; "
-          f"database {'PostgreSQL' if args.postgres else 'SQLite'}")
+          f"database {'PostgreSQL' if args.postgres else 'SQLite'}, {args.api_processes} API process(es)")
     print("| phase | request | n | p50 | p95 | p99 | mean | server p50 | server p99 |")
     print("|---|---|---|---|---|---|---|---|---|")
     for phase, kinds in results.items():

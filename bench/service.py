@@ -51,11 +51,25 @@ def _children(pid: int) -> list[int]:
         return []
 
 
+def _nice(pid: int) -> int:
+    """A process's nice value (Linux /proc); 0 when it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[16])
+    except OSError:
+        return 0
+
+
 @dataclass
 class RunningService:
     url: str
     api_pid: int
-    worker_pids: list[int]
+    worker_pids: list[int]  # serve's children at a lowered priority: its workers
+    extra_api_pids: list[int]  # the rest: its extra API processes (RLTRAIN_API_PROCESSES), multiprocessing's helper
+
+    @property
+    def api_pids(self) -> list[int]:
+        return [self.api_pid, *self.extra_api_pids]
     # One client kept open, as the SDK does: building one costs ~25 ms (its TLS context), which would
     # land on the service's clock.
     http: httpx.Client
@@ -93,7 +107,9 @@ def running_service(workers: int = 1, extra_env: dict[str, str] | None = None,
             if time.monotonic() > deadline:
                 raise TimeoutError("the worker did not finish the warm-up job within 60 s")
             time.sleep(0.1)
-        yield RunningService(url, proc.pid, _children(proc.pid), http)
+        children = _children(proc.pid)
+        yield RunningService(url, proc.pid, [c for c in children if _nice(c) > 0],
+                             [c for c in children if _nice(c) <= 0], http)
     finally:
         http.close()
         proc.send_signal(signal.SIGTERM)

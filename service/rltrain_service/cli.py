@@ -7,12 +7,10 @@ service by name: the service depends on the SDK, not the reverse).
 
 from __future__ import annotations
 
-import contextlib
 import ipaddress
 import logging
 import signal
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -55,17 +53,17 @@ def _check_ray(settings: Settings) -> None:
 
 
 def serve(host: str | None = None, port: int | None = None, workers: int | None = None,
-          no_auth: bool = False, executor: str | None = None, ray_address: str | None = None) -> None:
+          api_processes: int | None = None, no_auth: bool = False, executor: str | None = None,
+          ray_address: str | None = None) -> None:
     """Upgrade the database, start the worker processes, then run the API until interrupted."""
-    import uvicorn
-
     from rltrain_service.api.app import create_app
+    from rltrain_service.api.processes import ApiProcesses, listening_sockets, uvicorn_config, uvicorn_server
     from rltrain_service.auth import ensure_first_key
     from rltrain_service.worker.processes import WorkerPool
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    overrides: dict[str, Any] = {k: v for k, v in {"host": host, "port": port, "workers": workers}.items()
-                                 if v is not None}
+    overrides: dict[str, Any] = {k: v for k, v in {"host": host, "port": port, "workers": workers,
+                                                   "api_processes": api_processes}.items() if v is not None}
     if no_auth:
         overrides["auth"] = False
     settings = Settings(**overrides, **_executor_overrides(executor, ray_address))
@@ -81,6 +79,12 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     if secret:
         print(f"rltrain: created an API key for user 'default' (shown once, saved to {settings.key_file}, "
               f"mode 0600; the CLI and SDK on this machine find it there):\n\n    {secret}\n", flush=True)
+    # More API processes, each on its own socket of the same port (api/processes.py); bound before any
+    # worker starts, so that a port in use ends `serve` with nothing left running.
+    try:
+        listeners = listening_sockets(settings, settings.api_processes) if settings.api_processes > 1 else []
+    except OSError as exc:
+        raise click.ClickException(f"cannot listen on {settings.host}:{settings.port}: {exc.strerror}") from None
     # The Ray executor's one claimer process keeps as many jobs in flight as the cluster has room for.
     claimers = min(settings.workers, 1) if settings.executor == "ray" else settings.workers
     pool = WorkerPool(settings, claimers)
@@ -88,17 +92,17 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
         pool.start()
     what = f"the Ray cluster at {settings.ray_address}" if settings.executor == "ray" and claimers else (
         f"{claimers} worker(s)")
-    print(f"rltrain: API on http://{settings.host}:{settings.port} (docs at /docs), "
+    port_shown = listeners[0].getsockname()[1] if listeners else settings.port
+    processes = f" in {settings.api_processes} processes" if settings.api_processes > 1 else ""
+    print(f"rltrain: API on http://{settings.host}:{port_shown}{processes} (docs at /docs), "
           f"{what}, auth {'on' if settings.auth else 'OFF'}, "
           f"database {shown_url(settings.resolved_database_url())}", flush=True)
     app = create_app(settings, on_job_queued=pool.job_queued)
-    # Events are small JSON messages: compressing each one for each socket cost the API more CPU than the
-    # WebSocket handling itself (docs/benchmarks.md), for a few bytes saved on a local network.
-    # A stop drains requests for at most the grace period, then closes what lingers (a stalled client, an
-    # unread download) so that nothing holds the process past a container's or systemd's stop timeout.
-    server = _uvicorn_server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
-                                            ws_per_message_deflate=settings.ws_compression,
-                                            timeout_graceful_shutdown=settings.shutdown_grace_seconds))
+    config = uvicorn_config(app, settings)
+    server = uvicorn_server(config)
+    extra = ApiProcesses(settings, listeners[1:], pool.wakeup) if listeners else None
+    if extra is not None:
+        extra.start()
     # Each worker checkpoints its job and hands it back to the queue: started at the first signal,
     # beside the drain, and waited for before the process exits.
     stopping = threading.Thread(target=pool.stop, name="stop-workers")
@@ -107,30 +111,22 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
         if server.should_exit:  # a second signal: stop serving at once (the requeue still finishes)
             server.force_exit = True
         server.should_exit = True
+        if extra is not None:
+            extra.stop(force=server.force_exit)
         if not stopping.is_alive() and stopping.ident is None:
             stopping.start()
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, request_exit)
     try:
-        server.run()
+        server.run(sockets=listeners[:1] or None)
     finally:
+        if extra is not None:
+            extra.stop()
+            extra.join()
         if stopping.ident is None:
             stopping.start()
         stopping.join()
-
-
-def _uvicorn_server(config: Any) -> Any:
-    """uvicorn's server without its own signal handling: uvicorn re-raises SIGTERM after shutting down,
-    which would kill `serve` before it could stop its workers and exit 0."""
-    import uvicorn
-
-    class Server(uvicorn.Server):
-        @contextlib.contextmanager
-        def capture_signals(self) -> Iterator[None]:
-            yield
-
-    return Server(config)
 
 
 def worker(concurrency: int = 1, executor: str | None = None, ray_address: str | None = None) -> None:
@@ -240,13 +236,16 @@ RAY_ADDRESS_OPTION = click.option(
 @click.option("--host", default=None, help="Interface to bind (default 127.0.0.1).")
 @click.option("--port", type=int, default=None, help="Port (default 8000).")
 @click.option("--workers", type=click.IntRange(0, 256), default=None, help="Worker processes to start (default 2).")
+@click.option("--api-processes", type=click.IntRange(1, 64), default=None,
+              help="Processes answering requests on the port (default 1; each uses up to one core).")
 @click.option("--no-auth", is_flag=True, help="No API keys (only when binding a loopback address).")
 @EXECUTOR_OPTION
 @RAY_ADDRESS_OPTION
-def serve_command(host: str | None, port: int | None, workers: int | None, no_auth: bool,
+def serve_command(host: str | None, port: int | None, workers: int | None, api_processes: int | None, no_auth: bool,
                   executor: str | None, ray_address: str | None) -> None:
     """Run migrations, start the API and N worker processes on this machine (or one claimer for a Ray cluster)."""
-    serve(host=host, port=port, workers=workers, no_auth=no_auth, executor=executor, ray_address=ray_address)
+    serve(host=host, port=port, workers=workers, api_processes=api_processes, no_auth=no_auth, executor=executor,
+          ray_address=ray_address)
 
 
 @click.command("worker")

@@ -40,6 +40,10 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = 8000
     workers: int = Field(2, ge=0, le=256, description="Worker processes `rltrain serve` starts.")
+    api_processes: int = Field(
+        1, ge=1, le=64,
+        description="Processes `rltrain serve` answers requests in, on one port (each an event loop, so at most "
+                    "one core's worth of requests; more use more cores).")
     shutdown_grace_seconds: int = Field(
         10, ge=0, le=300,
         description="On SIGTERM, `serve` lets requests finish for at most this long, then closes the connections "
