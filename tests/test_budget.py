@@ -90,16 +90,23 @@ def test_concurrent_submissions_through_several_processes_never_pass_the_budget(
         assert len(clients[0].get(f"{API}/jobs").json()["data"]) == 5
 
 
-def test_the_window_slides_and_old_rows_are_deleted(db):
+def test_the_window_slides_and_old_rows_are_pruned(db, monkeypatch):
+    from rltrain_service.jobs import budget
+
     now = utcnow()
     with db.write() as session:
         session.execute(insert(SUBMISSIONS), [{"owner": "jo", "at": now - timedelta(seconds=s)} for s in (90, 61, 50)])
         session.execute(insert(SUBMISSIONS), {"owner": "kim", "at": now - timedelta(seconds=90)})
+    monkeypatch.setattr(budget, "_accepted", iter([1, budget.PRUNE_EVERY]))
     with db.write() as session:
-        take_submission(session, "jo", 2)  # the 50 s old one and this one
+        take_submission(session, "jo", 2)  # the 50 s old one and this one: room
     with db.write() as session, pytest.raises(RateLimited) as refused:
         take_submission(session, "jo", 2)
     assert refused.value.headers["Retry-After"] in {"10", "11"}  # when the 50 s old one leaves the window
     with db.read() as session:
+        assert session.scalar(select(func.count()).select_from(SUBMISSIONS)) == 5  # nothing pruned yet
+    with db.write() as session:
+        take_submission(session, "lee", 2)  # the PRUNE_EVERY-th accepted: every expired row goes
+    with db.read() as session:
         owners = sorted(session.scalars(select(SUBMISSIONS.c.owner)))
-    assert owners == ["jo", "jo", "kim"]  # jo's expired rows went with jo's next submission
+    assert owners == ["jo", "jo", "lee"]
