@@ -33,6 +33,8 @@ services:
       <<: *env
       # the operator key; the first start also creates a key for user 'default' and prints it in the log
       RLTRAIN_API_KEY: ${RLTRAIN_API_KEY:?set RLTRAIN_API_KEY to a secret of at least 32 characters}
+      # processes answering on port 8000 (README "More than one core for requests"); each up to one core
+      RLTRAIN_API_PROCESSES: ${RLTRAIN_API_PROCESSES:-1}
     ports: ["8000:8000"]
 
   worker:

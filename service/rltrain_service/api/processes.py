@@ -2,16 +2,16 @@
 
 ``serve`` binds one listening socket per API process on the same port (``SO_REUSEPORT``), and keeps
 them: process 0 is ``serve`` itself, each extra process accepts on its own, and the kernel spreads new
-connections evenly over them. (On one shared socket the process that happened to be idle took most of
-them, and a busy one kept its clients: docs/benchmarks.md, eighteenth session.) A connection the kernel
-gives to an extra process that is restarting waits in its socket's backlog for the replacement, which
-takes over the same socket. Where ``SO_REUSEPORT`` is missing, every process accepts on one shared
-socket. Everything the processes must agree on
-lives in the database (the queue, the per-minute submission budget, the active-job limit, revoked keys)
-or travels by the backend's event signal (event_signal.py: every API process has its own socket or
-``LISTEN``); the extra processes wake ``serve``'s workers through the pool's shared event, and only
-``serve`` itself runs the sweep scheduler. An extra process that dies is replaced; one whose parent is
-gone (``kill -9`` of ``serve``) stops by itself.
+connections evenly over them. (With all of them accepting on one shared socket, GET p99 under load did
+not improve on one process; with a socket each it did: docs/benchmarks.md, eighteenth session.) A
+connection the kernel gives to an extra process that is restarting waits in its socket's backlog for the
+replacement, which takes over the same socket. Off Linux every process accepts on one shared socket.
+
+Everything the processes must agree on lives in the database (the queue, the per-minute submission
+budget, the active-job limit, revoked keys) or travels by the backend's event signal (event_signal.py:
+every API process has its own socket or ``LISTEN``); the extra processes wake ``serve``'s workers
+through the pool's shared event, and only ``serve`` itself runs the sweep scheduler. An extra process
+that dies is replaced; one whose parent is gone (``kill -9`` of ``serve``) stops by itself.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import multiprocessing as mp
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from typing import Any
@@ -64,8 +65,8 @@ def uvicorn_server(config: Any) -> Any:
 
 
 def listening_sockets(settings: Settings, count: int) -> list[socket.socket]:
-    """``count`` sockets listening on the configured host and port, one per API process (see above); one
-    shared socket where the platform has no ``SO_REUSEPORT``. A port already in use is an OSError, as
+    """``count`` sockets listening on the configured host and port, one per API process (see above); off
+    Linux one shared socket, ``count`` times. A port already in use is an OSError, as
     with one process: the probe binds it alone first, so no other service's sockets join ours."""
     family = socket.AF_INET6 if ":" in settings.host else socket.AF_INET
     probe = socket.socket(family, socket.SOCK_STREAM)
@@ -75,7 +76,8 @@ def listening_sockets(settings: Settings, count: int) -> list[socket.socket]:
         port = probe.getsockname()[1]  # the port picked, for port 0
     finally:
         probe.close()
-    shared = not hasattr(socket, "SO_REUSEPORT")
+    # Elsewhere SO_REUSEPORT may exist without spreading connections (the BSDs): share one socket there.
+    shared = not (sys.platform.startswith("linux") and hasattr(socket, "SO_REUSEPORT"))
     sockets = []
     for _ in range(1 if shared else count):
         sock = socket.socket(family, socket.SOCK_STREAM)
