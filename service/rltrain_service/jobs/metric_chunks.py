@@ -29,7 +29,7 @@ from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, insert, select, update
+from sqlalchemy import bindparam, case, delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.models import METRIC_CHUNKS
@@ -47,31 +47,45 @@ _VALUE = np.dtype("<f8")
 Point = tuple[int, int, float]  # (seq, timestep, value)
 
 
+# Built once: ``append`` runs in every metric write of a worker, which holds SQLite's one write lock, and
+# building its statements (a few per series, a dozen series per flush) cost more than running them: a
+# 60-event flush 3.1-3.3 ms here before, of which this function about 1.7 (docs/benchmarks.md, eighteenth
+# session). The series' last chunk is read with its arrays only when it is short enough to take more.
+_C = METRIC_CHUNKS.c
+# (not named as columns: an update's own SET parameters take those names)
+_SERIES = ((_C.job_id == bindparam("series_job")) & (_C.kind == bindparam("series_kind"))
+           & (_C.name == bindparam("series_name")))
+_TAIL = (select(_C.first_seq, _C.points,
+                *(case((_C.points < MERGE_BELOW, column)).label(column.name)
+                  for column in (_C.seqs, _C.timesteps, _C.metric_values)))
+         .where(_SERIES).order_by(_C.first_seq.desc()).limit(1))
+_EXTEND_TAIL = (update(METRIC_CHUNKS).where(_SERIES, _C.first_seq == bindparam("tail_first_seq"))
+                .values(last_seq=bindparam("new_last_seq"), points=bindparam("new_points"),
+                        seqs=bindparam("new_seqs"), timesteps=bindparam("new_timesteps"),
+                        metric_values=bindparam("new_values")))
+_ADD = insert(METRIC_CHUNKS)
+
+
 def append(session: Session, job_id: str, points: dict[tuple[str, str], list[Point]]) -> None:
     """Add each series' new points (in seq order, after every point it holds) to the job's chunks."""
-    columns = METRIC_CHUNKS.c
     for (kind, name), new in points.items():
-        series = (columns.job_id == job_id, columns.kind == kind, columns.name == name)
+        series = {"series_job": job_id, "series_kind": kind, "series_name": name}
         seqs, timesteps, values = (np.asarray(part, dtype=dtype) for part, dtype in
                                    zip(zip(*new, strict=True), (_SEQ, _TIMESTEP, _VALUE), strict=True))
-        tail = session.execute(select(columns.first_seq, columns.points).where(*series)
-                               .order_by(columns.first_seq.desc()).limit(1)).first()
+        tail = session.execute(_TAIL, series).first()
         if tail is not None and tail.points < MERGE_BELOW:  # a short tail takes what fits: its bytes, then ours
             take = min(CHUNK_POINTS - tail.points, len(seqs))
-            at_tail = (*series, columns.first_seq == tail.first_seq)
-            held = session.execute(select(columns.seqs, columns.timesteps, columns.metric_values)
-                                   .where(*at_tail)).one()
-            session.execute(update(METRIC_CHUNKS).where(*at_tail).values(
-                last_seq=int(seqs[take - 1]), points=tail.points + take,
-                seqs=held.seqs + seqs[:take].tobytes(), timesteps=held.timesteps + timesteps[:take].tobytes(),
-                metric_values=held.metric_values + values[:take].tobytes()))
+            session.execute(_EXTEND_TAIL, {
+                **series, "tail_first_seq": tail.first_seq, "new_last_seq": int(seqs[take - 1]),
+                "new_points": tail.points + take, "new_seqs": tail.seqs + seqs[:take].tobytes(),
+                "new_timesteps": tail.timesteps + timesteps[:take].tobytes(),
+                "new_values": tail.metric_values + values[:take].tobytes()})
             seqs, timesteps, values = seqs[take:], timesteps[take:], values[take:]
         if len(seqs):
-            session.execute(insert(METRIC_CHUNKS), [
-                {"job_id": job_id, "kind": kind, "name": name, **_row(seqs[i:i + CHUNK_POINTS],
-                                                                      timesteps[i:i + CHUNK_POINTS],
-                                                                      values[i:i + CHUNK_POINTS])}
-                for i in range(0, len(seqs), CHUNK_POINTS)])
+            session.execute(_ADD, [{"job_id": job_id, "kind": kind, "name": name,
+                                    **_row(seqs[i:i + CHUNK_POINTS], timesteps[i:i + CHUNK_POINTS],
+                                           values[i:i + CHUNK_POINTS])}
+                                   for i in range(0, len(seqs), CHUNK_POINTS)])
 
 
 def supersede_after(session: Session, job_id: str, seq: int) -> None:
