@@ -59,3 +59,39 @@ def test_a_replaced_worker_keeps_its_slot_and_so_its_gpu(settings):
         assert pool.slots == [0, 1, 2]
     finally:
         pool.stop(timeout=20)
+
+
+def _sleep_on(event, ready) -> None:  # a stand-in for an idle worker, in its wait for the wake-up event
+    ready.set()
+    event.wait(120)
+
+
+def test_a_submission_never_waits_for_a_stopped_idle_worker(settings):
+    """``job_queued`` runs in the API's event loop. A multiprocessing Event's ``set()`` waits until every
+    process asleep on it has woken: with an idle worker stopped (SIGSTOP, a frozen cgroup) it blocked, and the
+    whole API with it. It must return at once, and the worker must still be woken once it runs again."""
+    import multiprocessing as mp
+    import threading
+
+    pool = WorkerPool(settings, count=0)
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    sleeper = ctx.Process(target=_sleep_on, args=(pool.wakeup, ready))
+    sleeper.start()
+    try:
+        assert ready.wait(30)
+        time.sleep(0.5)  # asleep in its wait
+        os.kill(sleeper.pid, signal.SIGSTOP)
+        calls = threading.Thread(target=lambda: [pool.job_queued() for _ in range(3)], daemon=True)
+        started = time.monotonic()
+        calls.start()
+        calls.join(2)
+        assert not calls.is_alive(), "job_queued() blocked on the stopped worker"
+        assert time.monotonic() - started < 0.5
+        os.kill(sleeper.pid, signal.SIGCONT)
+        sleeper.join(10)
+        assert sleeper.exitcode == 0  # it was woken, long before its 120 s
+    finally:
+        if sleeper.is_alive():
+            os.kill(sleeper.pid, signal.SIGCONT)
+            sleeper.kill()

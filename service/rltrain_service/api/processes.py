@@ -97,10 +97,11 @@ def api_process_main(settings_data: dict[str, Any], listener: socket.socket, wak
     until ``serve`` is gone. It runs no sweeps (``serve`` does) and wakes ``serve``'s workers through
     ``wakeup``, the pool's shared event."""
     from rltrain_service.api.app import create_app
+    from rltrain_service.worker.processes import Waker
 
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
     settings = Settings(**{**settings_data, "run_sweeps": False})
-    server = uvicorn_server(uvicorn_config(create_app(settings, on_job_queued=wakeup.set), settings))
+    server = uvicorn_server(uvicorn_config(create_app(settings, on_job_queued=Waker(wakeup)), settings))
 
     def request_exit(*_: object) -> None:
         if server.should_exit:

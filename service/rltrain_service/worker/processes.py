@@ -111,6 +111,36 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     worker.run()
 
 
+class Waker:
+    """Sets a multiprocessing Event (the pool's ``wakeup``) without ever blocking the caller.
+
+    ``Event.set()`` waits until every process sleeping on the event has woken (its Condition's
+    ``notify_all``), so called in the API's event loop it held every request until an idle, niced worker
+    got the CPU, and for as long as one was stopped (SIGSTOP, a frozen cgroup): the whole API hung. A call
+    here only marks a wake-up due; one thread per process does the ``set()``, coalescing the calls that
+    arrive meanwhile into one."""
+
+    def __init__(self, event: Any):
+        self.event = event
+        self._due = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    def __call__(self) -> None:
+        self._due.set()
+        if self._thread is None:
+            with self._lock:
+                if self._thread is None:
+                    self._thread = threading.Thread(target=self._run, name="wake-workers", daemon=True)
+                    self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            self._due.wait()
+            self._due.clear()
+            self.event.set()
+
+
 @dataclass
 class _Member:
     """One worker process of a pool."""
@@ -131,7 +161,8 @@ class WorkerPool:
         self._stopping = threading.Event()
         self._supervisor: threading.Thread | None = None
         self._started = 0
-        self.wakeup = self._ctx.Event()  # set by the API when a job is queued
+        self.wakeup = self._ctx.Event()  # set when a job is queued (through ``job_queued``, which never blocks)
+        self._wake = Waker(self.wakeup)
 
     def _spawn(self, slot: int) -> _Member:
         self._started += 1
@@ -187,8 +218,8 @@ class WorkerPool:
                 process.join(1.0)
 
     def job_queued(self) -> None:
-        """Wake an idle worker: a job was just queued."""
-        self.wakeup.set()
+        """Wake an idle worker: a job was just queued. Returns at once (``Waker``)."""
+        self._wake()
 
     def wait(self) -> None:
         """Block until stop() is called (from a signal handler)."""
