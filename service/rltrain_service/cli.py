@@ -98,8 +98,7 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
           f"{what}, auth {'on' if settings.auth else 'OFF'}, "
           f"database {shown_url(settings.resolved_database_url())}", flush=True)
     app = create_app(settings, on_job_queued=pool.job_queued)
-    config = uvicorn_config(app, settings)
-    server = uvicorn_server(config)
+    server = uvicorn_server(uvicorn_config(app, settings))
     extra = ApiProcesses(settings, listeners[1:], pool.wakeup) if listeners else None
     if extra is not None:
         extra.start()

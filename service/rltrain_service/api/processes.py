@@ -31,10 +31,6 @@ from rltrain_service.settings import Settings
 
 log = logging.getLogger("rltrain.api")
 
-#: How often an extra API process checks that ``serve`` is still there.
-PARENT_CHECK_SECONDS = 0.5
-
-
 def uvicorn_config(app: Any, settings: Settings) -> Any:
     """The one uvicorn configuration of every API process."""
     import uvicorn
@@ -97,7 +93,7 @@ def api_process_main(settings_data: dict[str, Any], listener: socket.socket, wak
     until ``serve`` is gone. It runs no sweeps (``serve`` does) and wakes ``serve``'s workers through
     ``wakeup``, the pool's shared event."""
     from rltrain_service.api.app import create_app
-    from rltrain_service.worker.processes import Waker
+    from rltrain_service.worker.processes import Waker, watch_parent
 
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
     settings = Settings(**{**settings_data, "run_sweeps": False})
@@ -111,15 +107,7 @@ def api_process_main(settings_data: dict[str, Any], listener: socket.socket, wak
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, request_exit)
 
-    def watch_parent() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(PARENT_CHECK_SECONDS)
-        log.warning("serve (%d) is gone; stopping", parent_pid)
-        request_exit()
-        time.sleep(settings.shutdown_grace_seconds + 5)
-        os._exit(1)
-
-    threading.Thread(target=watch_parent, name="watch-parent", daemon=True).start()
+    watch_parent(parent_pid, request_exit, settings.shutdown_grace_seconds + 5)
     gc.collect()
     gc.freeze()  # what the imports left lives as long as the process: out of the cyclic collector's scans
     server.run(sockets=[listener])
@@ -154,10 +142,6 @@ class ApiProcesses:
                 if not process.is_alive() and not self._stopping.is_set():
                     log.warning("%s exited with code %s; starting a replacement", process.name, process.exitcode)
                     self._processes[i] = self._spawn(self.listeners[i])
-
-    @property
-    def pids(self) -> list[int]:
-        return [p.pid for p in self._processes if p.pid is not None]
 
     def stop(self, force: bool = False) -> None:
         """SIGTERM each: they drain as ``serve`` does. Again with ``force``: they stop at once."""

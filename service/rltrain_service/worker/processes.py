@@ -13,6 +13,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,27 +22,24 @@ from rltrain_service.settings import Settings, load_plugins
 log = logging.getLogger("rltrain.workers")
 
 
-#: How often a worker checks that the process that started it is still there.
+#: How often a child process (a worker, an extra API process) checks that the process that started it is there.
 PARENT_CHECK_SECONDS = 0.5
 #: A worker whose parent died stops as on SIGTERM (checkpoint, requeue); if that takes longer, it exits anyway.
 ORPHAN_EXIT_SECONDS = 20.0
 
 
-def watch_parent(parent_pid: int, shutdown: threading.Event, wakeup: Any) -> None:
-    """Stop this worker when the process that started it is gone (``kill -9`` of ``serve`` or of
-    ``rltrain worker``): no worker runs on unsupervised, claiming jobs. Its job is checkpointed and
-    handed back as on SIGTERM; should that hang, the process exits after ``ORPHAN_EXIT_SECONDS`` and the
-    job comes back through its lease."""
+def watch_parent(parent_pid: int, stop: Callable[[], None], exit_after: float) -> None:
+    """Call ``stop()`` once the process that started this one is gone (``kill -9`` of ``serve`` or of
+    ``rltrain worker``): no child runs on unsupervised. Should the stop take longer than ``exit_after``
+    seconds, the process exits anyway (a worker's job then comes back through its lease)."""
 
     def watch() -> None:
         while os.getppid() == parent_pid:
             time.sleep(PARENT_CHECK_SECONDS)
-        log.warning("the process that started this worker (%d) is gone; stopping", parent_pid)
-        shutdown.set()
-        if wakeup is not None:
-            wakeup.set()
-        time.sleep(ORPHAN_EXIT_SECONDS)
-        log.error("still running %.0f s after its parent died; exiting", ORPHAN_EXIT_SECONDS)
+        log.warning("the process that started this one (%d) is gone; stopping", parent_pid)
+        stop()
+        time.sleep(exit_after)
+        log.error("still running %.0f s after its parent died; exiting", exit_after)
         os._exit(1)
 
     threading.Thread(target=watch, name="watch-parent", daemon=True).start()
@@ -96,7 +94,8 @@ def worker_process_main(settings_data: dict[str, Any], name: str, wakeup: Any = 
     if shutdown.is_set():  # asked to stop while starting: it holds no job yet
         return
     if parent_pid is not None:
-        watch_parent(parent_pid, shutdown, wakeup)
+        # Its job is checkpointed and handed back as on SIGTERM.
+        watch_parent(parent_pid, request_shutdown, ORPHAN_EXIT_SECONDS)
     if settings.warm_up:
         warm_up()
     # Everything alive now (torch, Gymnasium, SQLAlchemy, the warm-up's leftovers) lives as long as the
