@@ -39,6 +39,7 @@ _ADD_IF_ROOM = insert(SUBMISSIONS).from_select(
 ).returning(SUBMISSIONS.c.pk)  # (rowcount of an INSERT ... SELECT is -1 on psycopg)
 _OLDEST = select(func.min(SUBMISSIONS.c.at)).where(_WINDOW)
 _PRUNE = delete(SUBMISSIONS).where(SUBMISSIONS.c.at <= bindparam("cutoff"))
+_OWNER_LOCK = text("SELECT pg_advisory_xact_lock(hashtext(:key))")
 
 
 def owner_turn(session: Session, owner: str) -> None:
@@ -46,7 +47,7 @@ def owner_turn(session: Session, owner: str) -> None:
     transactions would each count (this budget, the active-job limit) before either inserts. SQLite's one
     writer already serializes them. Held to the end of the transaction; taking it again is free."""
     if session.get_bind().dialect.name == "postgresql":
-        session.execute(text("SELECT pg_advisory_xact_lock(hashtext(:key))"), {"key": f"rltrain.owner:{owner}"})
+        session.execute(_OWNER_LOCK, {"key": f"rltrain.owner:{owner}"})
 
 
 def take_submission(session: Session, owner: str, per_minute: int | None) -> None:
