@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
-from sqlalchemy import Select, bindparam, cast, exists, func, select
+from sqlalchemy import Row, Select, bindparam, cast, exists, func, select
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -24,7 +24,7 @@ from rltrain_service.jobs.budget import owner_turn, take_submission
 from rltrain_service.jobs.checkpoint_store import CorruptCheckpoint, checkpoint_store, read_verified
 from rltrain_service.jobs.events import NewEvent, append_first_events
 from rltrain_service.jobs.status import JobStatus, change_status
-from rltrain_service.jobs.views import stale_since, status_event_data
+from rltrain_service.jobs.views import JOB_PUBLIC_COLUMNS, stale_since, status_event_data
 from rltrain_service.spec import JobCreate, JobSpec
 
 log = logging.getLogger("rltrain.api")
@@ -136,6 +136,22 @@ def get_job(db: Database, job_id: str, owner: str | None = None) -> Job:
     if job is None or (owner is not None and job.owner != owner):
         raise NotFound(f"job '{job_id}' not found")
     return job
+
+
+_JOB_ROW_BY_ID = select(*(Job.__table__.c[name] for name in JOB_PUBLIC_COLUMNS)).where(
+    Job.__table__.c.id == bindparam("job_id"))
+
+
+def read_job(db: Database, job_id: str, owner: str | None = None) -> Row[Any]:
+    """``get_job`` for ``views.job_public`` only: the columns it reads, as a Core row (attributes named as
+    the model's), without an ORM session or object: a third less of a GET /jobs/{id}'s CPU (the most
+    frequent request; docs/benchmarks.md, nineteenth session). ``get_job`` is the plain version
+    (tests/test_views.py holds their views equal)."""
+    with db.read_connection() as connection:
+        row = connection.execute(_JOB_ROW_BY_ID, {"job_id": job_id}).first()
+    if row is None or (owner is not None and row.owner != owner):
+        raise NotFound(f"job '{job_id}' not found")
+    return row
 
 
 def _owned_for_update(session, job_id: str, owner: str | None) -> Job:

@@ -5,11 +5,25 @@ from __future__ import annotations
 from datetime import datetime, timedelta
 from typing import Any
 
+from sqlalchemy import Row
+
 from rltrain_service.db.models import Checkpoint, Job, utcnow
 from rltrain_service.jobs.manifest import job_manifest
 
+#: The columns ``job_public`` reads (and ``owner``, to check whose it is): what ``store.read_job`` selects,
+#: so the hottest read (GET /jobs/{id}) gets a Core row with these as attributes instead of an ORM object.
+JOB_PUBLIC_COLUMNS = (
+    "id", "owner", "spec", "status", "created_at", "started_at", "finished_at", "attempts", "cancel_requested",
+    "pause_requested", "running_seconds", "progress_timesteps", "progress_episodes", "steps_per_second",
+    "progress_updated_at", "heartbeat_at", "last_eval_return", "best_eval_return", "solved",
+    "mean_return_last_100", "error_code", "error_message", "last_resume", "group_id", "queued_reason", "runtime",
+)
 
-def job_progress(job: Job) -> dict[str, Any]:
+#: A stored job as the views read it: the ORM object, or a row of ``JOB_PUBLIC_COLUMNS``.
+StoredJob = Job | Row[Any]
+
+
+def job_progress(job: StoredJob) -> dict[str, Any]:
     total_timesteps, total_episodes = job.spec.get("total_timesteps"), job.spec.get("total_episodes")
     fractions = []
     if total_timesteps:
@@ -35,13 +49,13 @@ def job_progress(job: Job) -> dict[str, Any]:
     }
 
 
-def job_error(job: Job) -> dict[str, str] | None:
+def job_error(job: StoredJob) -> dict[str, str] | None:
     if job.error_code is None:
         return None
     return {"code": job.error_code, "message": job.error_message or ""}
 
 
-def stale_since(job: Job, stale_after_seconds: float) -> datetime | None:
+def stale_since(job: StoredJob, stale_after_seconds: float) -> datetime | None:
     """When a running job's worker last heartbeated, if that is so long ago that it counts as gone (the
     lease has not expired yet, so no other worker has taken the job over); otherwise None."""
     if job.status != "running" or job.heartbeat_at is None:
@@ -49,8 +63,9 @@ def stale_since(job: Job, stale_after_seconds: float) -> datetime | None:
     return job.heartbeat_at if utcnow() - job.heartbeat_at > timedelta(seconds=stale_after_seconds) else None
 
 
-def job_public(job: Job, stale_after_seconds: float) -> dict[str, Any]:
-    """The JobPublic of a stored job: its spec as stored, then its state."""
+def job_public(job: StoredJob, stale_after_seconds: float) -> dict[str, Any]:
+    """The JobPublic of a stored job (an ORM object, or a row of ``JOB_PUBLIC_COLUMNS``): its spec as
+    stored, then its state."""
     return {
         **job.spec,
         "id": job.id,

@@ -108,7 +108,7 @@ def list_jobs(
 @router.get("/{job_id}", response_model=JobPublic, responses=errors(404))
 async def get_job(job_id: str, db: DatabaseDep, settings: SettingsDep, principal: PrincipalDep) -> dict[str, Any]:
     # The most frequent request (every client's polling): read in the event loop (api/inline.py).
-    job = await read_in_loop(db, store.get_job, db, job_id, principal.user)
+    job = await read_in_loop(db, store.read_job, db, job_id, principal.user)
     return job_public(job, settings.stale_after_seconds)
 
 
