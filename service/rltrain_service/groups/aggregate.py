@@ -20,7 +20,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import trim_mean
 
 IQM_CUT = 0.25
 CI_SIZE = 0.95
@@ -30,6 +29,10 @@ BOOTSTRAP_SEED = 0
 
 def iqm(values: np.ndarray, axis: int | None = None) -> np.ndarray | float:
     """The interquartile mean: the mean of the middle 50 % of ``values`` (along ``axis``)."""
+    # Imported here: scipy.stats costs every API process most of a second of start-up, for group views only
+    # (tests/test_startup.py).
+    from scipy.stats import trim_mean
+
     return trim_mean(values, IQM_CUT, axis=axis)
 
 

@@ -18,7 +18,6 @@ from rltrain_service.db.models import Checkpoint
 from rltrain_service.envs.catalog import env_spaces
 from rltrain_service.envs.gridworld import ACTION_NAMES
 from rltrain_service.errors import Conflict, ValidationFailed
-from rltrain_service.exports.onnx_policy import policy_onnx
 from rltrain_service.jobs import store
 from rltrain_service.jobs.views import checkpoint_public
 from rltrain_service.schemas import CheckpointsPublic, PolicyTable, PredictRequest, PredictResponse
@@ -133,6 +132,10 @@ def export_onnx(job_id: str, checkpoint_id: str, db: DatabaseDep, principal: Pri
 
     checkpoint, parsed = store.first_intact(store.checkpoint_candidates(db, job_id, checkpoint_id, principal.user),
                                             read)
+    # Imported here: onnx (with ml_dtypes) costs every API process a second of start-up and its memory,
+    # for a request few make (tests/test_startup.py).
+    from rltrain_service.exports.onnx_policy import policy_onnx
+
     model = policy_onnx(Policy(parsed.tensors, parsed.metadata), parsed.tensors, job_id=job_id,
                         checkpoint_id=checkpoint.id, timestep=checkpoint.timestep, env_kwargs=job.spec["env_kwargs"])
     headers = {"Content-Disposition": f'attachment; filename="{job_id}-{checkpoint.id}.onnx"',
