@@ -53,6 +53,9 @@ class Server:
             "RLTRAIN_EVENTS_POLL_INTERVAL": "0.05",
             "PYTHONPATH": str(REPO),
             "RLTRAIN_API_KEY": OPERATOR_KEY,
+            # Each worker's warm-up trains every built-in agent for a few seconds of CPU at every start: the
+            # e2e module server of tests/test_e2e.py keeps it, as users run it; the rest start without.
+            "RLTRAIN_WARM_UP": "false",
             **self.extra_env,
         }
         env.pop("RLTRAIN_DATABASE_URL", None)

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -23,7 +24,7 @@ pytestmark = pytest.mark.timeout(240)
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    running = start_server(tmp_path_factory.mktemp("serve"), workers=2)
+    running = start_server(tmp_path_factory.mktemp("serve"), workers=2, RLTRAIN_WARM_UP="true")  # as users run it
     yield {"url": running.url, "port": running.port, "data_dir": running.data_dir, "proc": running.proc}
     running.stop()
 
@@ -323,3 +324,12 @@ def test_leaving_events_early_returns_within_a_second_sync_and_async(server, cli
             return time.monotonic() - started
 
     assert asyncio.run(leave_async()) < 1.0
+
+
+def test_each_worker_warms_up_at_start_as_users_run_it(server):
+    # tests.serving turns the warm-up off for the other servers; this one runs it as `serve` does by default
+    log = Path(server["data_dir"]) / "serve.log"
+    deadline = time.monotonic() + 90
+    while log.read_text().count("warm-up took") < 2:
+        assert time.monotonic() < deadline, f"no warm-up logged by both workers:\n{log.read_text()[-2000:]}"
+        time.sleep(0.2)
