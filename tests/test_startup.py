@@ -16,7 +16,6 @@ LAZY = ("onnx", "ml_dtypes", "scipy.stats", "onnxruntime")
 def test_the_api_app_and_the_cli_load_without_the_libraries_of_rare_requests():
     code = ("import sys\n"
             "import rltrain_service.cli, rltrain_service.api.app, rltrain_service.sweeps.scheduler\n"
-            "from rltrain_service.api.app import create_app\n"
             f"print(','.join(m for m in {LAZY!r} if m in sys.modules))\n")
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert loaded.stdout.strip() == "", f"imported at start: {loaded.stdout.strip()}"

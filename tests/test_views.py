@@ -56,7 +56,8 @@ def test_the_core_row_gives_the_same_view_as_the_orm_object_in_every_state(db: D
             _set(db, job.id, **values)
         plain, row = _both(db, job.id)
         assert row == plain, name
-    assert _both(db, job.id, owner=None)[0] == _both(db, job.id, owner=None)[1]
+    plain, row = _both(db, job.id, owner=None)
+    assert row == plain
     # the stale worker is seen through the row too
     stale = add_job(db, seed=99)
     _set(db, stale.id, status="running", heartbeat_at=now - timedelta(seconds=60))

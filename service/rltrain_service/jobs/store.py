@@ -125,7 +125,7 @@ def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = 
     return job, True
 
 
-# Every GET /jobs/{id} and events socket runs it: built once (building it cost a third of the read).
+# Every events socket and most job routes run it: built once (building it cost a third of the read).
 _JOB_BY_ID = select(Job).where(Job.id == bindparam("job_id"))
 
 
@@ -144,9 +144,9 @@ _JOB_ROW_BY_ID = select(*(Job.__table__.c[name] for name in JOB_PUBLIC_COLUMNS))
 
 def read_job(db: Database, job_id: str, owner: str | None = None) -> Row[Any]:
     """``get_job`` for ``views.job_public`` only: the columns it reads, as a Core row (attributes named as
-    the model's), without an ORM session or object: a third less of a GET /jobs/{id}'s CPU (the most
-    frequent request; docs/benchmarks.md, nineteenth session). ``get_job`` is the plain version
-    (tests/test_views.py holds their views equal)."""
+    the model's), without an ORM session or object: the read of a GET /jobs/{id} (the most frequent
+    request) took about 400 us instead of 650 in process (docs/benchmarks.md, nineteenth session).
+    ``get_job`` is the plain version (tests/test_views.py holds their views equal)."""
     with db.read_connection() as connection:
         row = connection.execute(_JOB_ROW_BY_ID, {"job_id": job_id}).first()
     if row is None or (owner is not None and row.owner != owner):
