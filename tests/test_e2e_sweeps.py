@@ -40,7 +40,8 @@ def test_a_tpe_sweep_with_median_pruning_prunes_and_ranks_its_trials(tmp_path):
                     jobs = [client.get(job_id) for job_id in group.job_ids]
                     cancelled = [j for j in jobs if j.status == "cancelled"]
                     assert all(j.error is not None and j.error.code == "pruned" for j in cancelled), jobs
-                    assert cancelled or all(j.status == "succeeded" for j in jobs)  # it may have ended meanwhile
+                    # Every job has ended (the sweep waits for them), cancelled or done before its cancel landed.
+                    assert all(j.status in ("cancelled", "succeeded") for j in jobs), [(j.id, j.status) for j in jobs]
                 else:
                     assert group.status["succeeded"] == 2
     finally:

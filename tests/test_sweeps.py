@@ -174,3 +174,41 @@ def test_a_retried_sweep_submission_with_its_idempotency_key_creates_nothing_mor
     other = api.post("/api/v1/sweeps", json={**body, "n_trials": 7}, headers={"Idempotency-Key": "s-1"})
     assert other.status_code == 409
     assert len(api.get("/api/v1/sweeps").json()["data"]) == 1
+
+
+def test_a_sweep_ends_only_after_its_pruned_trials_jobs_have_ended(api, app, settings):
+    """The last trial pruned while its job still trains: the cancel is only asked for (the worker stops
+    within about a second), so the sweep stays ``running`` until that job is ``cancelled``."""
+    from rltrain_service.jobs.checkpoint_store import checkpoint_store
+    from rltrain_service.jobs.events import NewEvent
+    from rltrain_service.jobs.queue import ProgressUpdate, claim_next_job, finish_job, record_progress
+    from rltrain_service.jobs.status import JobStatus
+
+    db = app.state.db
+    body = sweep_body(space={"learning_rate": {"type": "choice", "choices": [0.5, 0.05]}}, n_trials=2,
+                      seeds=[0], pruner={"type": "median", "n_startup_trials": 1, "n_warmup_evaluations": 0})
+    sweep_id = api.post("/api/v1/sweeps", json=body).json()["id"]
+    advance_all(db, settings, lambda: None)  # starts both trials
+    worker = Worker(settings, name="sweep-test-worker")
+    try:
+        worker.run_one()  # trial 0's job, to the end
+    finally:
+        worker.db.dispose()
+    advance_all(db, settings, lambda: None)
+    trials = {t["number"]: t for t in api.get(f"/api/v1/sweeps/{sweep_id}").json()["trials"]}
+    assert trials[0]["state"] == "complete" and trials[1]["state"] == "running", trials
+    claim = claim_next_job(db, "a-live-worker", 30)  # trial 1's job, running and heartbeating
+    assert claim is not None
+    store = checkpoint_store(db)
+    worst = NewEvent("metric", {"values": {"eval_return_mean": -1e6}}, kind="eval", timestep=300)
+    record_progress(db, store, claim, ProgressUpdate(events=[worst], timesteps=300, episodes=5))
+    advance_all(db, settings, lambda: None)
+    sweep = api.get(f"/api/v1/sweeps/{sweep_id}").json()
+    assert sweep["trial_counts"]["pruned"] == 1, sweep["trial_counts"]
+    job = api.get(f"/api/v1/jobs/{claim.job_id}").json()
+    assert job["status"] == "running" and job["cancel_requested"], job
+    assert sweep["status"] == "running", "the sweep finished while its pruned trial's job still trains"
+
+    finish_job(db, store, claim, JobStatus.CANCELLED, error_code="pruned", error_message="pruned")  # the worker stops
+    advance_all(db, settings, lambda: None)
+    assert api.get(f"/api/v1/sweeps/{sweep_id}").json()["status"] == "finished"

@@ -184,6 +184,17 @@ def refused_trial(db: Database, sweep: Sweep, number: int, params: dict[str, Any
     return trial
 
 
+def _pruned_jobs_still_active(db: Database, trials: list[SweepTrial]) -> bool:
+    """Whether a pruned trial's job has yet to end: its cancel was asked for, and a running job's worker
+    stops within about a second. The sweep is ``finished`` only once every job it started has ended."""
+    groups = [t.group_id for t in trials if t.state == "pruned" and t.group_id is not None]
+    if not groups:
+        return False
+    with db.read() as session:
+        return session.scalar(select(Job.pk).where(Job.group_id.in_(groups), Job.status.not_in(TERMINAL))
+                              .limit(1)) is not None
+
+
 def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Callable[[], None]) -> None:
     """One pass over the sweep (``sweep_id`` must be running)."""
     sweep = get_sweep(db, sweep_id)
@@ -208,7 +219,7 @@ def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Call
             continue
         running += 1
         on_job_queued()
-    if len(trials) >= planned and running == 0:
+    if len(trials) >= planned and running == 0 and not _pruned_jobs_still_active(db, trials):
         with db.write() as session:
             session.execute(update(Sweep).where(Sweep.id == sweep_id, Sweep.status == RUNNING)
                             .values(status=FINISHED, finished_at=utcnow()))
