@@ -18,7 +18,6 @@ from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Group, Job, utcnow
 from rltrain_service.errors import Conflict, NotFound
 from rltrain_service.jobs import store as job_store
-from rltrain_service.jobs.budget import take_submission
 from rltrain_service.jobs.status import TERMINAL, JobStatus
 from rltrain_service.spec import GroupCreate, JobSpec
 
@@ -45,8 +44,6 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
     jobs = [job_store.new_job_row(spec, owner=owner) for spec in specs]
     try:
         with db.write() as session:
-            take_submission(session, owner, per_minute)
-            job_store.check_active_limit(session, owner, len(specs), max_active)
             session.add(group)
             session.flush()
             for job in jobs:
@@ -54,6 +51,8 @@ def create_group(db: Database, request: GroupCreate, specs: list[JobSpec], *, ow
                 job_store.add_queued(session, job)
             if also is not None:
                 also(session, group)
+                session.flush()
+            job_store.admit(session, owner, len(specs), per_minute=per_minute, max_active=max_active)
     except IntegrityError:
         if idempotency_key is None:
             raise

@@ -80,17 +80,29 @@ def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None
 
 
 def check_active_limit(session: Session, owner: str, adding: int, max_active: int | None) -> None:
-    """429 when ``adding`` more jobs would take ``owner`` past ``max_active`` queued, running or paused ones.
-    Called in the write transaction that adds them, so no other submission can pass the same count meanwhile
-    (SQLite has one writer; PostgreSQL takes a per-owner lock), and a submission is one transaction, not two."""
+    """429 when the ``adding`` jobs this write transaction has inserted take ``owner`` past ``max_active``
+    queued, running or paused ones (the count includes them). Called last in that transaction
+    (``admit``), so no other submission can pass the same count meanwhile (SQLite has one writer;
+    PostgreSQL takes a per-owner lock), and a submission is one transaction, not two."""
     if max_active is None:
         return
     owner_turn(session, owner)
     active = active_jobs(session, owner)
-    if active + adding > max_active:
+    if active > max_active:
         what = "a job" if adding == 1 else f"{adding} jobs"
-        raise RateLimited(f"user '{owner}' has {active} queued, running or paused jobs; {what} more would pass "
-                          f"the limit of {max_active}", 30)
+        raise RateLimited(f"user '{owner}' has {active - adding} queued, running or paused jobs; {what} more "
+                          f"would pass the limit of {max_active}", 30)
+
+
+def admit(session: Session, owner: str, adding: int, *, per_minute: int | None, max_active: int | None) -> None:
+    """The last step of a submission's write transaction, after its rows are inserted: one place in
+    ``owner``'s per-minute budget and room for its ``adding`` jobs under the active-job limit, or
+    RateLimited (and the transaction's rollback takes the rows back).
+
+    Last, because on PostgreSQL the owner's concurrent submissions take turns from here to their commit
+    (``owner_turn``): a turn then spans the two counts and the commit, not the inserts too."""
+    take_submission(session, owner, per_minute)
+    check_active_limit(session, owner, adding, max_active)
 
 
 def add_queued(session: Session, job: Job) -> None:
@@ -112,9 +124,8 @@ def create_job(db: Database, request: JobCreate, spec: JobSpec, *, owner: str = 
 
     try:
         with db.write() as session:
-            take_submission(session, owner, per_minute)
-            check_active_limit(session, owner, 1, max_active)
             add_queued(session, job)
+            admit(session, owner, 1, per_minute=per_minute, max_active=max_active)
     except IntegrityError:
         if idempotency_key is None:
             raise

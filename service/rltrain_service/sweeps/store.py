@@ -35,8 +35,9 @@ def create_sweep(db: Database, request: SweepCreate, owner: str,
                   request_fingerprint=job_store.fingerprint(request) if idempotency_key else None)
     try:
         with db.write() as session:
-            take_submission(session, owner, per_minute)
             session.add(sweep)
+            session.flush()
+            take_submission(session, owner, per_minute)  # last: see jobs/store.admit
     except IntegrityError:
         existing = find_idempotent(db, owner, idempotency_key, request) if idempotency_key else None
         if existing is None:
