@@ -214,6 +214,38 @@ def test_a_commit_in_another_process_wakes_the_feed_before_its_next_poll(db):
     asyncio.run(scenario())
 
 
+def test_one_commit_that_appends_to_several_jobs_signals_each_of_them_once(db):
+    """A group's submission (or a packed worker's flush) appends to N jobs in one transaction: the commit
+    tells the API about every one of them, each with its last seq, and a rolled-back one about none."""
+    jobs = [add_job(db) for _ in range(3)]
+    heard: list[tuple[str, int]] = []
+
+    async def scenario():
+        listener = listener_for(db.url, lambda job_id, seq: heard.append((job_id, seq)))
+        if listener is None:  # SQLite without its local socket: nothing to listen on
+            return
+        await listener.start()
+        if isinstance(listener, PostgresListener):
+            await asyncio.wait_for(listener.listening.wait(), 10)
+        with pytest.raises(RuntimeError), db.write() as session:
+            append_events(session, jobs[0].id, [NewEvent("log", {"level": "info", "message": "undone"})])
+            raise RuntimeError("rolled back")
+        expected = []
+        with db.write() as session:
+            for job in jobs:
+                append_events(session, job.id, [NewEvent("log", {"level": "info", "message": "one"})])
+                expected.append((job.id, append_events(session, job.id, [
+                    NewEvent("log", {"level": "info", "message": "two"})])))
+        deadline = time.monotonic() + 10
+        while sorted(heard) != sorted(expected) and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.2)  # nothing more comes
+        await listener.stop()
+        assert sorted(heard) == sorted(expected)
+
+    asyncio.run(scenario())
+
+
 def test_a_forged_or_stale_hint_does_not_make_a_socket_spin(db):
     """A hint past the job's real end (a forged datagram, say) wakes the socket once; it reads nothing,
     forgets the hint, and waits for real news."""

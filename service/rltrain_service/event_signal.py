@@ -33,7 +33,8 @@ from sqlalchemy.engine import make_url
 log = logging.getLogger("rltrain.api")
 
 CHANNEL = "rltrain_events"
-NOTIFY = text(f"SELECT pg_notify('{CHANNEL}', :line)")
+#: One statement for every job a transaction appended to (a group's N seeds: one round trip, not N).
+NOTIFY = text(f"SELECT pg_notify('{CHANNEL}', line) FROM unnest(CAST(:lines AS text[])) AS line")
 _MAX_SOCKET_PATH = 100  # sun_path holds 108 bytes on Linux, 104 on macOS
 _SOCKET_NAME_LENGTH = 16  # "<pid>-<6 hex>", at most
 

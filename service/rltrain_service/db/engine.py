@@ -242,8 +242,7 @@ class Database:
             yield session
             appended = session.info.get(APPENDED_EVENTS)
             if appended and self.notifies:  # delivered by PostgreSQL when (and only if) this commits
-                for job_id, seq in appended.items():
-                    session.execute(NOTIFY, {"line": encode_line(job_id, seq)})
+                session.execute(NOTIFY, {"lines": [encode_line(job_id, seq) for job_id, seq in appended.items()]})
         if appended and self.on_commit is not None:
             self.on_commit(appended)
 
