@@ -3,11 +3,12 @@ process (``RLTRAIN_API_PROCESSES``, replicas on other machines sharing one Postg
 same window.
 
 A submission (a job, a group of seeds, a sweep) takes its place in the write transaction that stores it,
-as that transaction's last step (``jobs/store.admit``), so it counts only once it is accepted: a refused or invalid request, or a retry that replays an earlier
-job, leaves nothing behind, and a submission that fails after taking its place gives it back with its
-rollback. Concurrent submissions cannot pass the same count: SQLite has one writer, and on PostgreSQL
-they take turns per owner (``owner_turn``). Rows that have left the window are deleted now and then
-(``PRUNE_EVERY``), so the table holds about a minute of submissions.
+as that transaction's last step (``jobs/store.admit``), so it counts only once it is accepted: a refused
+or invalid request, or a retry that replays an earlier job, leaves nothing behind, and a submission that
+fails after taking its place gives it back with its rollback. Concurrent submissions cannot pass the
+same count: SQLite has one writer, and on PostgreSQL they take turns per owner (``owner_turn``). Rows
+that have left the window are deleted now and then (``PRUNE_EVERY``), so the table holds about a minute
+of submissions.
 """
 
 from __future__ import annotations
