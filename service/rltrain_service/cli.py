@@ -10,6 +10,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 import signal
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ from sqlalchemy import inspect
 from sqlalchemy.engine import make_url
 
 from rltrain_service import __version__
+from rltrain_service.db.connections import api_process_bound, capacity_warning, worker_process_bound
 from rltrain_service.db.engine import Database
 from rltrain_service.db.migrate import upgrade_to_head
 from rltrain_service.settings import Settings
@@ -71,9 +73,13 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
         raise click.ClickException(f"refusing to serve {settings.host} without auth; --no-auth is for loopback only")
     _check_ray(settings)
     upgrade_to_head(settings.resolved_database_url())
+    # The Ray executor's one claimer process keeps as many jobs in flight as the cluster has room for.
+    claimers = min(settings.workers, 1) if settings.executor == "ray" else settings.workers
     db = Database(settings.resolved_database_url())
     try:
         secret = ensure_first_key(db, settings)
+        _warn_of_connections(db, settings.api_processes * api_process_bound(db) + claimers * worker_process_bound(db),
+                             f"{settings.api_processes} API process(es) and {claimers} worker(s)")
     finally:
         db.dispose()
     if secret:
@@ -85,8 +91,6 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
         listeners = listening_sockets(settings, settings.api_processes) if settings.api_processes > 1 else []
     except OSError as exc:
         raise click.ClickException(f"cannot listen on {settings.host}:{settings.port}: {exc.strerror}") from None
-    # The Ray executor's one claimer process keeps as many jobs in flight as the cluster has room for.
-    claimers = min(settings.workers, 1) if settings.executor == "ray" else settings.workers
     pool = WorkerPool(settings, claimers)
     if claimers:
         pool.start()
@@ -142,12 +146,24 @@ def worker(concurrency: int = 1, executor: str | None = None, ray_address: str |
     if settings.executor == "ray":
         _ray_claimer(settings, stop)
         return
+    db = Database(settings.resolved_database_url())
+    try:
+        _warn_of_connections(db, concurrency * worker_process_bound(db), f"{concurrency} worker(s)")
+    finally:
+        db.dispose()
     pool = WorkerPool(settings, concurrency)
     pool.start()
     print(f"rltrain: {concurrency} worker(s) on {shown_url(settings.resolved_database_url())}", flush=True)
     while not stop.wait(0.5):
         pass
     pool.stop()
+
+
+def _warn_of_connections(db: Database, planned: int, what: str) -> None:
+    """Say on stderr when ``planned`` connections could pass what the PostgreSQL server allows."""
+    warning = capacity_warning(db, planned, what)
+    if warning is not None:
+        print(f"rltrain: warning: {warning}", file=sys.stderr, flush=True)
 
 
 def _stop_on_signals(stop: threading.Event) -> None:
