@@ -100,7 +100,7 @@ def admit(session: Session, owner: str, adding: int, *, per_minute: int | None, 
     RateLimited (and the transaction's rollback takes the rows back).
 
     Last, because on PostgreSQL the owner's concurrent submissions take turns from here to their commit
-    (``owner_turn``): a turn then spans the two counts and the commit, not the inserts too."""
+    (``owner_turn``): a turn then spans the two counts, the NOTIFY and the commit, not the inserts too."""
     take_submission(session, owner, per_minute)
     check_active_limit(session, owner, adding, max_active)
 
