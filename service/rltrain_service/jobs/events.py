@@ -10,6 +10,7 @@ from typing import Any
 
 from pydantic_core import to_jsonable_python
 from sqlalchemy import bindparam, insert, select, update
+from sqlalchemy import inspect as sa_inspect
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
@@ -47,12 +48,32 @@ def append_events(session: Session, job_id: str, events: list[NewEvent]) -> int:
 
 
 def append_first_events(session: Session, job: Job, events: list[NewEvent]) -> None:
-    """A new job's first events, numbered from 1: the job (not yet flushed) is inserted with its
-    ``last_seq`` already counting them, so no UPDATE is needed (``append_events`` for every later one)."""
+    """A new job's first events, numbered from 1: the job (a new ``Job``, not in any session) is inserted
+    with its ``last_seq`` already counting them, so no UPDATE is needed (``append_events`` for every later
+    one). The job's row goes in by ``insert_new_job``; ``job`` stays a plain object outside the session."""
     job.last_seq = len(events)
+    insert_new_job(session, job)
+    _insert(session, job.id, 1, events)
+
+
+# (attribute, column) of every mapped column of Job, and the insert of one row, built once.
+_JOB_COLUMNS = [(attr.key, attr.columns[0].key) for attr in sa_inspect(Job).column_attrs]
+_INSERT_JOB = insert(JOBS)
+
+
+def insert_new_job(session: Session, job: Job) -> None:
+    """Insert a new job's row from the attributes set on ``job`` (those left unset take their column's
+    default, as in the ORM's insert), in one Core statement: about 100 us a job on SQLite where the ORM's
+    unit of work (``insert_new_job_plain``, the readable reference) took 230-420 us (docs/benchmarks.md,
+    twentieth session). ``tests/test_job_insert.py`` holds the two equal."""
+    values = job.__dict__
+    session.execute(_INSERT_JOB, [{column: values[attr] for attr, column in _JOB_COLUMNS if attr in values}])
+
+
+def insert_new_job_plain(session: Session, job: Job) -> None:
+    """``insert_new_job`` through the ORM: ``job`` joins the session and is flushed."""
     session.add(job)
     session.flush()
-    _insert(session, job.id, 1, events)
 
 
 def _insert(session: Session, job_id: str, first: int, events: list[NewEvent]) -> None:
