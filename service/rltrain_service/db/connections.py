@@ -11,9 +11,14 @@ does not (``capacity_warning``).
 
 from __future__ import annotations
 
+import logging
+
 from sqlalchemy import Engine, text
+from sqlalchemy.exc import DBAPIError
 
 from rltrain_service.db.engine import Database
+
+log = logging.getLogger("rltrain.db")
 
 #: The API's LISTEN connection (``event_signal.PostgresListener``), outside every pool.
 LISTENER_CONNECTIONS = 1
@@ -46,8 +51,12 @@ def capacity_warning(db: Database, planned: int, what: str) -> str | None:
     pass the server's ``max_connections`` less its superuser reserve; None when they fit, or on SQLite."""
     if db.is_sqlite:
         return None
-    with db.engine.connect() as connection:
-        allowed, in_use = connection.execute(_SERVER_LIMITS).one()
+    try:
+        with db.engine.connect() as connection:
+            allowed, in_use = connection.execute(_SERVER_LIMITS).one()
+    except DBAPIError as exc:  # a server that hides these from this role: no check, rather than no start
+        log.info("could not read the server's connection limits: %s", exc.orig)
+        return None
     in_use -= 1  # this check's own
     if in_use + planned <= allowed:
         return None
