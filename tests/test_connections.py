@@ -8,6 +8,7 @@ from sqlalchemy import text
 
 from rltrain_service.db.connections import api_process_bound, capacity_warning, pool_bound, worker_process_bound
 from rltrain_service.db.engine import Database
+from rltrain_service.settings import Settings
 from tests.conftest import _postgres_schema_url
 from tests.serving import start_server
 
@@ -17,11 +18,17 @@ _ALLOWED = text("SELECT current_setting('max_connections')::int - "
                 "current_setting('superuser_reserved_connections')::int")
 
 
-def test_a_pool_opens_no_more_than_its_bound(postgres_db):
+@pytest.mark.parametrize("sizes", [None, (2, 1)])
+def test_a_pool_opens_no_more_than_its_bound(postgres_db, sizes):
     """The bound is what the pool really does: that many sessions at once get a connection each, one
-    more waits for one to come back."""
+    more waits for one to come back; with the defaults, and with the pool settings."""
+    if sizes is not None:
+        settings = Settings(database_url=postgres_db.url, db_pool_size=sizes[0], db_max_overflow=sizes[1])
+        postgres_db = Database.for_settings(settings)
+        assert api_process_bound(postgres_db) == 3 * sizes[0] + 2 * sizes[1] + 1
     engine = postgres_db.engine
     bound = pool_bound(engine)
+    assert bound == (15 if sizes is None else sum(sizes))
     held = [engine.connect() for _ in range(bound)]
     try:
         assert engine.pool.checkedout() == bound
@@ -33,6 +40,8 @@ def test_a_pool_opens_no_more_than_its_bound(postgres_db):
             connection.close()
     assert api_process_bound(postgres_db) == sum(pool_bound(e) for e in postgres_db.engines) + 1
     assert worker_process_bound(postgres_db) == bound
+    if sizes is not None:
+        postgres_db.dispose()
 
 
 def test_the_warning_says_when_the_worst_case_could_pass_max_connections(postgres_db, tmp_path):
@@ -61,13 +70,15 @@ def test_serve_warns_at_start_when_its_processes_could_pass_max_connections(tmp_
         probe.dispose()
     servers = []
     try:
-        for n, data_dir in ((1, tmp_path / "one"), (processes, tmp_path / "many")):
-            data_dir.mkdir()
-            servers.append(start_server(data_dir, workers=0, database=url, RLTRAIN_API_PROCESSES=str(n)))
+        small_pools = {"RLTRAIN_DB_POOL_SIZE": "1", "RLTRAIN_DB_MAX_OVERFLOW": "0"}
+        for n, name, env in ((1, "one", {}), (processes, "many", {}), (processes, "many-small", small_pools)):
+            (tmp_path / name).mkdir()
+            servers.append(start_server(tmp_path / name, workers=0, database=url, RLTRAIN_API_PROCESSES=str(n), **env))
             servers[-1].stop()
-        one, many = ((s.data_dir / "serve.log").read_text() for s in servers)
+        one, many, many_small = ((s.data_dir / "serve.log").read_text() for s in servers)
         assert "PostgreSQL connections" not in one, one
         assert f"rltrain: warning: {processes} API process(es) and 0 worker(s) may open up to" in many, many
+        assert "PostgreSQL connections" not in many_small, many_small  # 4 connections a process
     finally:
         for server in servers:
             server.stop()

@@ -75,7 +75,7 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
     upgrade_to_head(settings.resolved_database_url())
     # The Ray executor's one claimer process keeps as many jobs in flight as the cluster has room for.
     claimers = min(settings.workers, 1) if settings.executor == "ray" else settings.workers
-    db = Database(settings.resolved_database_url())
+    db = Database.for_settings(settings)
     try:
         secret = ensure_first_key(db, settings)
         _warn_of_connections(db, settings.api_processes * api_process_bound(db) + claimers * worker_process_bound(db),
@@ -146,7 +146,7 @@ def worker(concurrency: int = 1, executor: str | None = None, ray_address: str |
     if settings.executor == "ray":
         _ray_claimer(settings, stop)
         return
-    db = Database(settings.resolved_database_url())
+    db = Database.for_settings(settings)
     try:
         _warn_of_connections(db, concurrency * worker_process_bound(db), f"{concurrency} worker(s)")
     finally:

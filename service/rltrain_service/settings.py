@@ -32,6 +32,15 @@ class Settings(BaseSettings):
         None,
         description="SQLAlchemy URL; default sqlite:///<data_dir>/rltrain.db; postgresql+psycopg://... to scale out.",
     )
+    db_pool_size: int = Field(
+        5, ge=1, le=1000,
+        description="PostgreSQL: connections each process's main pool keeps open (an API process's event loop "
+                    "keeps twice as many); see README 'Connections'.",
+    )
+    db_max_overflow: int = Field(
+        10, ge=0, le=1000,
+        description="PostgreSQL: connections each of a process's pools may open beyond its size under load.",
+    )
     database_lock_timeout: float = Field(
         10.0, gt=0, le=600,
         description="Seconds a SQLite write waits for another process's lock; past it the write counts as a "

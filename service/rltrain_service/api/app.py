@@ -33,7 +33,7 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        app.state.db = Database(settings.resolved_database_url(), lock_timeout=settings.database_lock_timeout)
+        app.state.db = Database.for_settings(settings)
         app.state.event_feed = EventFeed(app.state.db, settings.events_poll_interval)
         app.state.key_watch = KeyWatch(app.state.db)
         # This lifespan's own runner: a second lifespan of the same app (a test harness's) starts its own.

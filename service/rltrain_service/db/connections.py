@@ -62,5 +62,6 @@ def capacity_warning(db: Database, planned: int, what: str) -> str | None:
         return None
     return (f"{what} may open up to {planned} PostgreSQL connections under load, and {in_use} are open now; "
             f"the server allows {allowed} (max_connections less superuser_reserved_connections). Past that it "
-            f"refuses connections and requests get 503 until some close: raise max_connections, or run fewer "
-            f"API processes or workers against this server")
+            f"refuses connections and requests get 503 until some close: raise max_connections, run fewer "
+            f"API processes or workers against this server, or lower RLTRAIN_DB_POOL_SIZE and "
+            f"RLTRAIN_DB_MAX_OVERFLOW")

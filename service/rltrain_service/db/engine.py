@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from contextvars import ContextVar
 from pathlib import Path
-from typing import Any, ParamSpec, TypeVar
+from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
@@ -39,6 +39,9 @@ from sqlalchemy.util.concurrency import greenlet_spawn
 
 from rltrain_service.db.faults import sqlite_lock_timeout
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
+
+if TYPE_CHECKING:
+    from rltrain_service.settings import Settings
 
 _READ_OPTION = "rltrain_read_only"
 #: SQLite: when this thread's write must give up (its turn and SQLite's lock share one lock timeout).
@@ -54,8 +57,11 @@ SQLITE_POOL_SIZE = 40
 INLINE_READ_BUSY_MS = 20
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
 APPENDED_EVENTS = "rltrain.appended_events"
-#: PostgreSQL: connections the event loop's asynchronous engine keeps open (``Database.run_in_loop``).
-LOOP_POOL_SIZE = 10
+#: PostgreSQL: connections the main pool keeps open, and how many more it opens under load (SQLAlchemy's
+#: defaults; the ``db_pool_size`` and ``db_max_overflow`` settings). The event loop's asynchronous pool
+#: (``Database.run_in_loop``) keeps twice ``pool_size`` open, with the same overflow.
+DEFAULT_POOL_SIZE = 5
+DEFAULT_MAX_OVERFLOW = 10
 
 P = ParamSpec("P")
 T = TypeVar("T")
@@ -85,7 +91,8 @@ class Database:
     """
 
     def __init__(self, url: str, on_commit: Callable[[Mapping[str, int]], None] | None = None,
-                 lock_timeout: float = DEFAULT_LOCK_TIMEOUT):
+                 lock_timeout: float = DEFAULT_LOCK_TIMEOUT, pool_size: int = DEFAULT_POOL_SIZE,
+                 max_overflow: int = DEFAULT_MAX_OVERFLOW):
         self.url = url
         parsed = make_url(url)
         self.is_sqlite = parsed.get_backend_name() == "sqlite"
@@ -100,7 +107,7 @@ class Database:
                                                 pool_size=SQLITE_POOL_SIZE, max_overflow=SQLITE_POOL_SIZE)
             _configure_sqlite(self.engine, int(lock_timeout * 1000))
         else:
-            self.engine = create_engine(url, pool_pre_ping=True)
+            self.engine = create_engine(url, pool_pre_ping=True, pool_size=pool_size, max_overflow=max_overflow)
         self._main = _Sessions(self.engine)
         # Per context, not per thread: on PostgreSQL the event loop's requests share its thread and
         # interleave (``run_in_loop``); elsewhere each thread has its own context, as it had its own
@@ -117,7 +124,8 @@ class Database:
             # The event loop's PostgreSQL connections: psycopg's asynchronous ones, driven through
             # SQLAlchemy's asyncio extension, so that the loop's short reads and writes never need a
             # thread (``run_in_loop``). Its sync_engine is a plain Engine for the same sessions.
-            self._loop_engine = create_async_engine(url, pool_pre_ping=True, pool_size=LOOP_POOL_SIZE)
+            self._loop_engine = create_async_engine(url, pool_pre_ping=True, pool_size=2 * pool_size,
+                                                    max_overflow=max_overflow)
             self._loop = _Sessions(self._loop_engine.sync_engine)
         self._inline: _Sessions | None = None
         if self.is_sqlite:
@@ -127,6 +135,13 @@ class Database:
                                           pool_size=2, max_overflow=6, pool_timeout=0)
             _configure_sqlite(inline_engine, INLINE_READ_BUSY_MS)
             self._inline = _Sessions(inline_engine)
+
+    @classmethod
+    def for_settings(cls, settings: Settings) -> Database:
+        """The database the settings name, with their lock timeout and pool sizes: how every process of
+        the service opens it."""
+        return cls(settings.resolved_database_url(), lock_timeout=settings.database_lock_timeout,
+                   pool_size=settings.db_pool_size, max_overflow=settings.db_max_overflow)
 
     @property
     def engines(self) -> tuple[Engine, ...]:

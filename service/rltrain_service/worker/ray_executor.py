@@ -123,7 +123,7 @@ class JobActor:
         self.settings = Settings(**settings_data)
         torch.set_num_threads(self.settings.torch_threads)
         load_plugins(self.settings)
-        self.db = Database(self.settings.resolved_database_url(), lock_timeout=self.settings.database_lock_timeout)
+        self.db = Database.for_settings(self.settings)
         self.store = checkpoint_store(self.db)
         self.shutdown = threading.Event()
         if self.settings.warm_up:  # as a local worker does: the first job runs at speed

@@ -32,7 +32,7 @@ class Worker:
                  wakeup: Any = None, limit_memory: bool = False, executor: Executor | None = None):
         self.settings = settings
         self.wakeup = wakeup  # an Event-like object set when a job is queued, or None: poll only
-        self.db = Database(settings.resolved_database_url(), lock_timeout=settings.database_lock_timeout)
+        self.db = Database.for_settings(settings)
         self.shutdown = shutdown or threading.Event()
         self.worker_id = name or f"{socket.gethostname()}:{os.getpid()}"
         if executor is None and settings.executor == "ray":
