@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 from sqlalchemy import select
 
-from rltrain_service.db.models import JOBS, Group, utcnow
+from rltrain_service.db.models import JOBS, Group, Job, utcnow
 from rltrain_service.jobs import store
 from rltrain_service.jobs.events import insert_new_job, insert_new_job_plain
 from rltrain_service.jobs.resolve import resolve_job
@@ -43,6 +43,9 @@ def test_the_fast_insert_stores_what_the_orm_stores(db, in_group):
         with db.write() as session:
             insert(session, job)
         jobs.append(job)
+    assert all(isinstance(job.pk, int) for job in jobs) and jobs[1].pk > jobs[0].pk  # set, as the ORM sets it
+    with db.read() as session:
+        assert [session.get(Job, job.pk).id for job in jobs] == [job.id for job in jobs]
     plain, fast = (_row(db, job.id) for job in jobs)
     plain.pop("idempotency_key"), fast.pop("idempotency_key")
     assert fast == plain

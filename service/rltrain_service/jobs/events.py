@@ -58,16 +58,17 @@ def append_first_events(session: Session, job: Job, events: list[NewEvent]) -> N
 
 # (attribute, column) of every mapped column of Job, and the insert of one row, built once.
 _JOB_COLUMNS = [(attr.key, attr.columns[0].key) for attr in sa_inspect(Job).column_attrs]
-_INSERT_JOB = insert(JOBS)
+_INSERT_JOB = insert(JOBS).returning(JOBS.c.pk)
 
 
 def insert_new_job(session: Session, job: Job) -> None:
     """Insert a new job's row from the attributes set on ``job`` (those left unset take their column's
-    default, as in the ORM's insert), in one Core statement: about 100 us a job on SQLite where the ORM's
-    unit of work (``insert_new_job_plain``, the readable reference) took 230-420 us (docs/benchmarks.md,
-    twentieth session). ``tests/test_job_insert.py`` holds the two equal."""
+    default, as in the ORM's insert) and set its ``pk``, in one Core statement: about 100 us a job on
+    SQLite where the ORM's unit of work (``insert_new_job_plain``, the readable reference) took 230-420 us
+    (docs/benchmarks.md, twentieth session). ``tests/test_job_insert.py`` holds the two equal."""
     values = job.__dict__
-    session.execute(_INSERT_JOB, [{column: values[attr] for attr, column in _JOB_COLUMNS if attr in values}])
+    job.pk = session.execute(_INSERT_JOB, {column: values[attr] for attr, column in _JOB_COLUMNS
+                                           if attr in values}).scalar_one()
 
 
 def insert_new_job_plain(session: Session, job: Job) -> None:
