@@ -63,8 +63,8 @@ _INSERT_JOB = insert(JOBS).returning(JOBS.c.pk)
 
 def insert_new_job(session: Session, job: Job) -> None:
     """Insert a new job's row from the attributes set on ``job`` (those left unset take their column's
-    default, as in the ORM's insert) and set its ``pk``, in one Core statement: about 100 us a job on
-    SQLite where the ORM's unit of work (``insert_new_job_plain``, the readable reference) took 230-420 us
+    default, as in the ORM's insert) and set its ``pk``, in one Core statement: 140-210 us a job on
+    SQLite where the ORM's unit of work (``insert_new_job_plain``, the readable reference) took 370-410 us
     (docs/benchmarks.md, twentieth session). ``tests/test_job_insert.py`` holds the two equal."""
     values = job.__dict__
     job.pk = session.execute(_INSERT_JOB, {column: values[attr] for attr, column in _JOB_COLUMNS
