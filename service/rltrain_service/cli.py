@@ -146,11 +146,12 @@ def worker(concurrency: int = 1, executor: str | None = None, ray_address: str |
     if settings.executor == "ray":
         _ray_claimer(settings, stop)
         return
-    db = Database.for_settings(settings)
-    try:
-        _warn_of_connections(db, concurrency * worker_process_bound(db), f"{concurrency} worker(s)")
-    finally:
-        db.dispose()
+    if make_url(settings.resolved_database_url()).get_backend_name() == "postgresql":  # SQLite: nothing to count
+        db = Database.for_settings(settings)
+        try:
+            _warn_of_connections(db, concurrency * worker_process_bound(db), f"{concurrency} worker(s)")
+        finally:
+            db.dispose()
     pool = WorkerPool(settings, concurrency)
     pool.start()
     print(f"rltrain: {concurrency} worker(s) on {shown_url(settings.resolved_database_url())}", flush=True)

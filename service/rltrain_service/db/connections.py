@@ -12,8 +12,9 @@ does not (``capacity_warning``).
 from __future__ import annotations
 
 import logging
+from typing import cast
 
-from sqlalchemy import Engine, text
+from sqlalchemy import Engine, QueuePool, text
 from sqlalchemy.exc import DBAPIError
 
 from rltrain_service.db.engine import Database
@@ -30,9 +31,8 @@ _SERVER_LIMITS = text(
 
 def pool_bound(engine: Engine) -> int:
     """The most connections ``engine``'s pool opens at once: its size and its overflow."""
-    pool = engine.pool
-    size = getattr(pool, "size", None)
-    return (size() if callable(size) else 0) + max(0, getattr(pool, "_max_overflow", 0))
+    pool = cast(QueuePool, engine.pool)  # PostgreSQL's engines (and the event loop's adapted one) queue
+    return pool.size() + pool._max_overflow
 
 
 def api_process_bound(db: Database) -> int:

@@ -14,7 +14,6 @@ from rltrain_service.db.models import Sweep, SweepTrial, utcnow
 from rltrain_service.errors import Conflict, NotFound
 from rltrain_service.groups import store as group_store
 from rltrain_service.jobs import store as job_store
-from rltrain_service.jobs.budget import take_submission
 from rltrain_service.jobs.status import TERMINAL
 from rltrain_service.spec import SweepCreate
 
@@ -37,7 +36,7 @@ def create_sweep(db: Database, request: SweepCreate, owner: str,
         with db.write() as session:
             session.add(sweep)
             session.flush()
-            take_submission(session, owner, per_minute)  # last: see jobs/store.admit
+            job_store.admit(session, owner, 0, per_minute=per_minute, max_active=None)
     except IntegrityError:
         existing = find_idempotent(db, owner, idempotency_key, request) if idempotency_key else None
         if existing is None:
