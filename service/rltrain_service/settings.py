@@ -9,6 +9,7 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from rltrain.paths import KEY_FILE_NAME, default_data_dir
+from rltrain_service.db import defaults as db_defaults
 
 #: The shortest operator key ``serve`` accepts (the keys it creates are 47 characters).
 MIN_OPERATOR_KEY_LENGTH = 32
@@ -33,16 +34,16 @@ class Settings(BaseSettings):
         description="SQLAlchemy URL; default sqlite:///<data_dir>/rltrain.db; postgresql+psycopg://... to scale out.",
     )
     db_pool_size: int = Field(
-        5, ge=1, le=1000,
+        db_defaults.POOL_SIZE, ge=1, le=1000,
         description="PostgreSQL: connections each process's main pool keeps open (an API process's event loop "
                     "keeps twice as many); see README 'Connections'.",
     )
     db_max_overflow: int = Field(
-        10, ge=0, le=1000,
+        db_defaults.MAX_OVERFLOW, ge=0, le=1000,
         description="PostgreSQL: connections each of a process's pools may open beyond its size under load.",
     )
     database_lock_timeout: float = Field(
-        10.0, gt=0, le=600,
+        db_defaults.LOCK_TIMEOUT, gt=0, le=600,
         description="Seconds a SQLite write waits for another process's lock; past it the write counts as a "
                     "transient fault (workers retry it, the API answers 503 with Retry-After).",
     )

@@ -37,6 +37,7 @@ from sqlalchemy.ext.asyncio import AsyncEngine, create_async_engine
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.util.concurrency import greenlet_spawn
 
+from rltrain_service.db import defaults
 from rltrain_service.db.faults import sqlite_lock_timeout
 from rltrain_service.event_signal import NOTIFY, commit_signal_for, encode_line
 
@@ -46,9 +47,6 @@ if TYPE_CHECKING:
 _READ_OPTION = "rltrain_read_only"
 #: SQLite: when this thread's write must give up (its turn and SQLite's lock share one lock timeout).
 _WRITE_DEADLINE = threading.local()
-#: Seconds a SQLite write waits for another process's write lock before it fails as a transient fault
-#: (workers retry it, the API answers 503): the ``database_lock_timeout`` setting's default.
-DEFAULT_LOCK_TIMEOUT = 10.0
 #: Connections kept open per process on SQLite: one per thread that may run a request or a write at once
 #: (the API's thread pool has 40), so a busy API does not open and configure a new one per request.
 SQLITE_POOL_SIZE = 40
@@ -57,11 +55,6 @@ SQLITE_POOL_SIZE = 40
 INLINE_READ_BUSY_MS = 20
 # session.info key: {job id: last seq} of the events a write transaction appended (jobs/events.py)
 APPENDED_EVENTS = "rltrain.appended_events"
-#: PostgreSQL: connections the main pool keeps open, and how many more it opens under load (SQLAlchemy's
-#: defaults; the ``db_pool_size`` and ``db_max_overflow`` settings). The event loop's asynchronous pool
-#: (``Database.run_in_loop``) keeps twice ``pool_size`` open, with the same overflow.
-DEFAULT_POOL_SIZE = 5
-DEFAULT_MAX_OVERFLOW = 10
 
 P = ParamSpec("P")
 T = TypeVar("T")
@@ -91,8 +84,8 @@ class Database:
     """
 
     def __init__(self, url: str, on_commit: Callable[[Mapping[str, int]], None] | None = None,
-                 lock_timeout: float = DEFAULT_LOCK_TIMEOUT, pool_size: int = DEFAULT_POOL_SIZE,
-                 max_overflow: int = DEFAULT_MAX_OVERFLOW):
+                 lock_timeout: float = defaults.LOCK_TIMEOUT, pool_size: int = defaults.POOL_SIZE,
+                 max_overflow: int = defaults.MAX_OVERFLOW):
         self.url = url
         parsed = make_url(url)
         self.is_sqlite = parsed.get_backend_name() == "sqlite"
