@@ -212,3 +212,43 @@ def test_a_sweep_ends_only_after_its_pruned_trials_jobs_have_ended(api, app, set
     finish_job(db, store, claim, JobStatus.CANCELLED, error_code="pruned", error_message="pruned")  # the worker stops
     advance_all(db, settings, lambda: None)
     assert api.get(f"/api/v1/sweeps/{sweep_id}").json()["status"] == "finished"
+
+
+def test_a_pruned_trial_whose_job_still_trains_counts_against_max_concurrent(api, app, settings):
+    """``max_concurrent`` bounds the trials training at once: a pruned trial's job that has yet to stop
+    still holds a worker, so the next trial starts only once that job has ended."""
+    from rltrain_service.jobs.checkpoint_store import checkpoint_store
+    from rltrain_service.jobs.events import NewEvent
+    from rltrain_service.jobs.queue import ProgressUpdate, claim_next_job, finish_job, record_progress
+    from rltrain_service.jobs.status import JobStatus
+
+    db = app.state.db
+    body = sweep_body(space={"learning_rate": {"type": "choice", "choices": [0.5, 0.05, 0.005]}}, n_trials=3,
+                      seeds=[0], max_concurrent=1,
+                      pruner={"type": "median", "n_startup_trials": 1, "n_warmup_evaluations": 0})
+    sweep_id = api.post("/api/v1/sweeps", json=body).json()["id"]
+
+    def trial_states() -> dict[int, str]:
+        return {t["number"]: t["state"] for t in api.get(f"/api/v1/sweeps/{sweep_id}").json()["trials"]}
+
+    advance_all(db, settings, lambda: None)  # trial 0
+    worker = Worker(settings, name="sweep-test-worker")
+    try:
+        worker.run_one()  # trial 0's job, to the end
+    finally:
+        worker.db.dispose()
+    advance_all(db, settings, lambda: None)  # trial 0 complete; trial 1 starts
+    assert trial_states() == {0: "complete", 1: "running"}
+    claim = claim_next_job(db, "a-live-worker", 30)  # trial 1's job, training
+    assert claim is not None
+    store = checkpoint_store(db)
+    worst = NewEvent("metric", {"values": {"eval_return_mean": -1e6}}, kind="eval", timestep=300)
+    record_progress(db, store, claim, ProgressUpdate(events=[worst], timesteps=300, episodes=5))
+    advance_all(db, settings, lambda: None)  # trial 1 pruned; its job's cancel is asked for
+    assert trial_states() == {0: "complete", 1: "pruned"}, "a trial started while a pruned one's job still trains"
+    advance_all(db, settings, lambda: None)
+    assert 2 not in trial_states()
+
+    finish_job(db, store, claim, JobStatus.CANCELLED, error_code="pruned", error_message="pruned")  # it stops
+    advance_all(db, settings, lambda: None)
+    assert trial_states() == {0: "complete", 1: "pruned", 2: "running"}

@@ -184,15 +184,17 @@ def refused_trial(db: Database, sweep: Sweep, number: int, params: dict[str, Any
     return trial
 
 
-def _pruned_jobs_still_active(db: Database, trials: list[SweepTrial]) -> bool:
-    """Whether a pruned trial's job has yet to end: its cancel was asked for, and a running job's worker
-    stops within about a second. The sweep is ``finished`` only once every job it started has ended."""
+def _pruned_trials_still_stopping(db: Database, trials: list[SweepTrial]) -> int:
+    """How many pruned trials have a job that has yet to end: its cancel was asked for, and a running job's
+    worker stops within about a second (or, if that worker died, once its lease ends). Such a trial still
+    holds a worker, so it counts against ``max_concurrent``, and the sweep is ``finished`` only once every
+    job it started has ended."""
     groups = [t.group_id for t in trials if t.state == "pruned" and t.group_id is not None]
     if not groups:
-        return False
+        return 0
     with db.read() as session:
-        return session.scalar(select(Job.pk).where(Job.group_id.in_(groups), Job.status.not_in(TERMINAL))
-                              .limit(1)) is not None
+        return len(set(session.scalars(select(Job.group_id).where(Job.group_id.in_(groups),
+                                                                  Job.status.not_in(TERMINAL)))))
 
 
 def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Callable[[], None]) -> None:
@@ -206,8 +208,9 @@ def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Call
         if trial.state == "running":
             follow_trial(db, settings, request, trials, trial)
     running = sum(t.state == "running" for t in trials)
+    stopping = _pruned_trials_still_stopping(db, trials)
     planned = space.planned_trials(request)
-    while running < request.max_concurrent and len(trials) < planned:
+    while running + stopping < request.max_concurrent and len(trials) < planned:
         params = next_params(request, trials)
         try:
             trials.append(start_trial(db, settings, sweep, request, len(trials), params))
@@ -219,7 +222,7 @@ def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Call
             continue
         running += 1
         on_job_queued()
-    if len(trials) >= planned and running == 0 and not _pruned_jobs_still_active(db, trials):
+    if len(trials) >= planned and running == 0 and stopping == 0:
         with db.write() as session:
             session.execute(update(Sweep).where(Sweep.id == sweep_id, Sweep.status == RUNNING)
                             .values(status=FINISHED, finished_at=utcnow()))
