@@ -104,3 +104,27 @@ def test_a_job_past_its_memory_limit_fails_with_memory_limit_and_the_worker_carr
         db.dispose()
     finally:
         server.stop()
+
+
+def test_a_packs_memory_counts_the_workers_baseline_once():
+    """A pack trains its seeds in one worker process: its estimate is that process's baseline and each
+    seed's own share, not the pack size times a whole job's estimate (which refused 8 packed PPO CartPole
+    seeds as 3.13 GiB), and it is what the worker's memory limit allows."""
+    from rltrain_service.agents.base import WORKER_BASELINE_BYTES, jobs_memory_bytes
+    from rltrain_service.errors import ValidationFailed
+    from rltrain_service.groups.resolve import resolve_group
+    from rltrain_service.jobs.resolve import estimate_job
+    from rltrain_service.spec import GroupCreate
+
+    settings = Settings()
+    job = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 50_000}
+    specs = resolve_group(GroupCreate.model_validate({"job": job, "n_seeds": 8, "pack": 8}), settings)
+    one = estimate_job(specs[0]).memory_bytes
+    assert jobs_memory_bytes([one] * 8) == WORKER_BASELINE_BYTES + 8 * (one - WORKER_BASELINE_BYTES)
+    assert 8 * one > settings.max_job_memory_bytes >= jobs_memory_bytes([one] * 8)
+
+    tight = Settings(max_job_memory_bytes=jobs_memory_bytes([one] * 8) - 1)
+    with pytest.raises(ValidationFailed) as refused_pack:
+        resolve_group(GroupCreate.model_validate({"job": job, "n_seeds": 8, "pack": 8}), tight)
+    assert refused_pack.value.detail[0]["loc"] == ["pack"], refused_pack.value.detail
+    resolve_group(GroupCreate.model_validate({"job": job, "n_seeds": 8, "pack": 7}), tight)  # one seed less fits

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
@@ -76,6 +76,13 @@ class TrainingResult:
 WORKER_BASELINE_BYTES = 400 * 2**20
 #: A checkpoint write holds its tensors, their serialised bytes and the database driver's copy at once.
 CHECKPOINT_COPIES = 3
+
+
+def jobs_memory_bytes(estimates: Iterable[int]) -> int:
+    """What one worker process needs to train these jobs at once (a pack of seeds), from each job's
+    estimate: the process's baseline once, and each job's own share (its estimate less the baseline every
+    estimate includes)."""
+    return WORKER_BASELINE_BYTES + sum(max(estimate - WORKER_BASELINE_BYTES, 0) for estimate in estimates)
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 
+from rltrain_service.agents.base import jobs_memory_bytes
 from rltrain_service.agents.packed import unpackable_reason
 from rltrain_service.errors import ValidationFailed
 from rltrain_service.jobs.resolve import estimate_job, gib, resolve_job
@@ -35,7 +36,7 @@ def resolve_group(request: GroupCreate, settings: Settings) -> list[JobSpec]:
             raise ValidationFailed.at(["pack"], reason)
         if first.device.startswith("cuda") or first.resources.num_gpus:
             raise ValidationFailed.at(["pack"], "packed seeds train on the CPU: ask for no GPU, or set pack to 1")
-        packed = min(request.pack, len(seeds)) * estimate_job(first).memory_bytes
+        packed = jobs_memory_bytes([estimate_job(first).memory_bytes] * min(request.pack, len(seeds)))
         if packed > settings.max_job_memory_bytes:
             raise ValidationFailed.at(["pack"], f"{request.pack} packed seeds would need about {gib(packed)} in "
                                                 f"one worker, more than {gib(settings.max_job_memory_bytes)} "

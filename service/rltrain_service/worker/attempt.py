@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 
 from sqlalchemy.exc import SQLAlchemyError
 
-from rltrain_service.agents.base import WORKER_BASELINE_BYTES, TrainingResult
+from rltrain_service.agents.base import WORKER_BASELINE_BYTES, TrainingResult, jobs_memory_bytes
 from rltrain_service.agents.device import DeviceUnavailable
 from rltrain_service.agents.trainer import job_device, run_packed_training, run_training, runtime
 from rltrain_service.db.engine import Database
@@ -190,9 +190,8 @@ def _start(db: Database, store: CheckpointStore, settings: Settings, claim: Clai
 
 def _memory_extra(settings: Settings, specs: list[JobSpec]) -> int:
     """What a worker process may map beyond its baseline while it trains these jobs."""
-    need = sum(max(estimate_job(spec).memory_bytes, spec.resources.memory or 0) - WORKER_BASELINE_BYTES
-               for spec in specs)
-    return max(need, 0) + settings.job_memory_headroom_bytes
+    need = jobs_memory_bytes(max(estimate_job(spec).memory_bytes, spec.resources.memory or 0) for spec in specs)
+    return need - WORKER_BASELINE_BYTES + settings.job_memory_headroom_bytes
 
 
 def _attempt(db: Database, store: CheckpointStore, settings: Settings, claim: Claim,
