@@ -149,18 +149,16 @@ async def loaded(client: HttpxClients | AiohttpClients, ws_url: str, clients: in
             break
         assert time.monotonic() < deadline, f"the long jobs did not start: {statuses}"
         await asyncio.sleep(0.2)
-    stop = asyncio.Event()
     received = [0]
 
     async def follow(job_id: str) -> None:
+        # Iterating the socket, not ``wait_for(ws.recv(), ...)`` per message: that made a task and a timer
+        # for every event, and the clients' loop, which shares the cores with the API, spent 0.7 CPU-s
+        # on the phase's ~30k events where this spends 0.4 (docs/benchmarks.md, twenty-first session).
         async with connect(f"{ws_url}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH,
                            close_timeout=0.5) as ws:
-            while not stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), 0.5)
-                    received[0] += 1
-                except TimeoutError:
-                    pass
+            async for _ in ws:
+                received[0] += 1
 
     followers = [asyncio.create_task(follow(long_ids[i % training])) for i in range(sockets if training else 0)]
     await asyncio.sleep(3.0 if followers else 0.0)  # the sockets have replayed and follow live
@@ -189,8 +187,11 @@ async def loaded(client: HttpxClients | AiohttpClients, ws_url: str, clients: in
     rng = random.Random(0)
     await asyncio.gather(*(open_loop_user(rng.uniform(0, pace)) if pace else closed_loop_user()
                            for _ in range(clients)))
-    stop.set()
-    await asyncio.gather(*followers)
+    for follower in followers:
+        follower.cancel()  # each closes its socket on the way out
+    for outcome in await asyncio.gather(*followers, return_exceptions=True):
+        if not isinstance(outcome, asyncio.CancelledError | None):
+            raise outcome  # a socket that failed, not one this phase stopped
     for job_id in long_ids:
         await client.post(f"/api/v1/jobs/{job_id}/cancel")
     print(f"(the {sockets} sockets received {received[0]:,} events meanwhile)")
