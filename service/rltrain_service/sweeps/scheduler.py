@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import optuna
 from optuna.trial import TrialState, create_trial
-from sqlalchemy import select, update
+from sqlalchemy import distinct, func, select, update
 from sqlalchemy.orm import Session
 
 from rltrain_service.db.engine import Database
@@ -193,8 +193,8 @@ def _pruned_trials_still_stopping(db: Database, trials: list[SweepTrial]) -> int
     if not groups:
         return 0
     with db.read() as session:
-        return len(set(session.scalars(select(Job.group_id).where(Job.group_id.in_(groups),
-                                                                  Job.status.not_in(TERMINAL)))))
+        return session.scalar(select(func.count(distinct(Job.group_id)))
+                              .where(Job.group_id.in_(groups), Job.status.not_in(TERMINAL))) or 0
 
 
 def advance(db: Database, settings: Settings, sweep_id: str, on_job_queued: Callable[[], None]) -> None:
