@@ -20,6 +20,7 @@ from datetime import timedelta
 from sqlalchemy import String, bindparam, delete, func, insert, select, text
 from sqlalchemy.orm import Session
 
+from rltrain_service.db import raw_sqlite
 from rltrain_service.db.models import SUBMISSIONS, UTCDateTime, utcnow
 from rltrain_service.errors import RateLimited
 
@@ -61,7 +62,7 @@ def take_submission(session: Session, owner: str, per_minute: int | None) -> Non
     now = utcnow()
     cutoff = now - timedelta(seconds=WINDOW_SECONDS)
     window = {"owner": owner, "cutoff": cutoff}
-    added = connection.execute(_ADD_IF_ROOM, {**window, "now": now, "limit": per_minute}).first()
+    added = raw_sqlite.scalar(session, _ADD_IF_ROOM, {**window, "now": now, "limit": per_minute})
     if added is None:
         oldest = connection.execute(_OLDEST, window).scalar_one()
         retry = max(1, math.ceil(WINDOW_SECONDS - (now - oldest).total_seconds()))

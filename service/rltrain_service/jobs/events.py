@@ -14,6 +14,7 @@ from sqlalchemy import inspect as sa_inspect
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
+from rltrain_service.db import raw_sqlite
 from rltrain_service.db.engine import APPENDED_EVENTS
 from rltrain_service.db.models import EVENTS, JOBS, Event, Job, utcnow
 from rltrain_service.jobs import metric_chunks
@@ -59,16 +60,20 @@ def append_first_events(session: Session, job: Job, events: list[NewEvent]) -> N
 # (attribute, column) of every mapped column of Job, and the insert of one row, built once.
 _JOB_COLUMNS = [(attr.key, attr.columns[0].key) for attr in sa_inspect(Job).column_attrs]
 _INSERT_JOB = insert(JOBS).returning(JOBS.c.pk)
+_INSERT_EVENTS = insert(EVENTS)
+#: The columns ``_insert`` gives every event row.
+_EVENT_KEYS = ("job_id", "seq", "type", "kind", "timestep", "episode", "time", "data")
 
 
 def insert_new_job(session: Session, job: Job) -> None:
     """Insert a new job's row from the attributes set on ``job`` (those left unset take their column's
-    default, as in the ORM's insert) and set its ``pk``, in one Core statement: 140-210 us a job on
+    default, as in the ORM's insert) and set its ``pk``, in one Core statement (on SQLite run on the sqlite3
+    connection itself: db/raw_sqlite.py): 140-210 us a job on
     SQLite where the ORM's unit of work (``insert_new_job_plain``, the readable reference) took 370-410 us
     (docs/benchmarks.md, twentieth session). ``tests/test_job_insert.py`` holds the two equal."""
     values = job.__dict__
-    job.pk = session.execute(_INSERT_JOB, {column: values[attr] for attr, column in _JOB_COLUMNS
-                                           if attr in values}).scalar_one()
+    given = {column: values[attr] for attr, column in _JOB_COLUMNS if attr in values}
+    job.pk = raw_sqlite.scalar(session, _INSERT_JOB, given, column_keys=tuple(given))
 
 
 def insert_new_job_plain(session: Session, job: Job) -> None:
@@ -84,7 +89,7 @@ def _insert(session: Session, job_id: str, first: int, events: list[NewEvent]) -
     rows = [{"job_id": job_id, "seq": first + i, "type": e.type, "kind": e.kind, "timestep": e.timestep,
              "episode": e.episode, "time": e.time or now, "data": to_jsonable_python(e.data)}
             for i, e in enumerate(events)]
-    session.execute(insert(EVENTS), rows)
+    raw_sqlite.execute_many(session, _INSERT_EVENTS, rows, _EVENT_KEYS)
     # The charts' copy of the metrics, in the same transaction (jobs/metric_chunks.py).
     metric_chunks.append(session, job_id, metric_chunks.group_points(
         (row["seq"], row["kind"], row["timestep"], row["data"].get("values", {}))

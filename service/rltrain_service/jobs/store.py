@@ -11,12 +11,13 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
-from sqlalchemy import Row, Select, bindparam, cast, exists, func, select
+from sqlalchemy import Row, Select, String, bindparam, cast, exists, func, select
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from rltrain.checkpoint import CheckpointFormatError
+from rltrain_service.db import raw_sqlite
 from rltrain_service.db.engine import Database
 from rltrain_service.db.models import Checkpoint, Group, Job, Sweep, utcnow
 from rltrain_service.errors import Conflict, NotFound, RateLimited, ValidationFailed
@@ -59,12 +60,16 @@ def find_idempotent(db: Database, owner: str, key: str, spec: JobCreate) -> Job 
 
 
 # Built once (each submission runs them; building one costs more CPU than running it).
+# The statuses are parameters with their values, not a literal list (which SQLAlchemy expands per execution):
+# db/raw_sqlite.py runs it on SQLite's own connection.
 _ACTIVE_JOBS = select(func.count()).select_from(Job).where(
-    Job.owner == bindparam("owner"), Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED]))
+    Job.owner == bindparam("owner"),
+    Job.status.in_([bindparam(f"active_{status}", status.value, type_=String)
+                    for status in (JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.PAUSED)]))
 
 
 def active_jobs(session: Session, owner: str) -> int:
-    return session.execute(_ACTIVE_JOBS, {"owner": owner}).scalar() or 0
+    return raw_sqlite.scalar(session, _ACTIVE_JOBS, {"owner": owner}) or 0
 
 
 def new_job_row(spec: JobSpec, *, owner: str, idempotency_key: str | None = None,
