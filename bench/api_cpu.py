@@ -15,9 +15,9 @@ import time
 
 import httpx
 
-from bench.common import machine
+from bench.common import cpu_seconds, machine
 from bench.load import SMALL_JOB
-from bench.service import AUTH, _cpu_seconds, running_service
+from bench.service import AUTH, running_service
 
 
 async def measure(url: str, api_pid: int, requests: int, clients: int) -> dict[str, tuple[float, float]]:
@@ -27,7 +27,7 @@ async def measure(url: str, api_pid: int, requests: int, clients: int) -> dict[s
         for _ in range(50):  # warm
             await client.get(f"/api/v1/jobs/{job_id}")
         for kind in ("GET", "POST"):
-            cpu, wall = _cpu_seconds(api_pid), time.perf_counter()
+            cpu, wall = cpu_seconds(api_pid), time.perf_counter()
 
             async def user(kind: str = kind) -> None:
                 for _ in range(requests // clients):
@@ -37,7 +37,7 @@ async def measure(url: str, api_pid: int, requests: int, clients: int) -> dict[s
                         (await client.post("/api/v1/jobs", json=SMALL_JOB)).raise_for_status()
 
             await asyncio.gather(*(user() for _ in range(clients)))
-            out[kind] = ((_cpu_seconds(api_pid) - cpu) / requests * 1000, time.perf_counter() - wall)
+            out[kind] = ((cpu_seconds(api_pid) - cpu) / requests * 1000, time.perf_counter() - wall)
     return out
 
 

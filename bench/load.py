@@ -1,13 +1,14 @@
 """API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50] [--pace S]
-[--training 2] [--http httpx|aiohttp] [--postgres URL]``.
+[--training 2] [--http httpx|aiohttp] [--api-processes N] [--postgres URL] [--followers-in-loop]``.
 
 One ``rltrain serve`` with 2 workers on a fresh SQLite file (``--postgres URL``: on a fresh schema of that
 PostgreSQL database instead). Idle: one client, nothing training, GET
 /jobs/{id} and POST /jobs one after another. Loaded: ``--training`` workers (both by default) training a
-long PPO job, ``--sockets`` WebSockets following those jobs, and ``--clients`` clients submitting
-``--jobs`` jobs between them, each reading its job back 3 times after every submission. Prints p50 /
-p95 / p99 per request kind and phase, measured in this process (the clients share its one event loop
-and the machine's cores).
+long PPO job, ``--sockets`` WebSockets following those jobs (in a process of their own, bench/followers.py;
+``--followers-in-loop``: in the clients' event loop, as before the twenty-second session), and
+``--clients`` clients submitting ``--jobs`` jobs between them, each reading its job back 3 times after
+every submission. Prints p50 / p95 / p99 per request kind and phase, measured in this process (the
+clients share its one event loop, and the machine's cores with the service).
 
 By default the load is a closed loop: each client sends its next request as soon as the last is
 answered, so the API runs flat out and a request's latency is mostly its wait behind the other
@@ -31,11 +32,11 @@ import time
 from typing import Any
 
 import httpx
-from websockets.asyncio.client import connect
 
-from bench.common import machine
+from bench.common import cpu_seconds, machine
+from bench.followers import Followers
 from bench.latency import postgres_schema_url
-from bench.service import AUTH, _cpu_seconds, running_service
+from bench.service import AUTH, running_service
 
 LONG_JOB = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 5_000_000, "seed": 0,
             "eval": {"every_timesteps": 20_000, "episodes": 5}}
@@ -139,7 +140,8 @@ async def idle(client: HttpxClients | AiohttpClients, n: int) -> dict[str, list[
 
 
 async def loaded(client: HttpxClients | AiohttpClients, ws_url: str, clients: int, jobs: int,
-                 sockets: int, pace: float, training: int = 2) -> dict[str, list[float]]:
+                 sockets: int, pace: float, training: int = 2, followers_in_loop: bool = False,
+                 ) -> dict[str, list[float]]:
     long_ids = [(await client.post("/api/v1/jobs", json={**LONG_JOB, "seed": i})).json()["id"]
                 for i in range(training)]
     deadline = time.monotonic() + 60
@@ -149,19 +151,10 @@ async def loaded(client: HttpxClients | AiohttpClients, ws_url: str, clients: in
             break
         assert time.monotonic() < deadline, f"the long jobs did not start: {statuses}"
         await asyncio.sleep(0.2)
-    received = [0]
-
-    async def follow(job_id: str) -> None:
-        # Iterating the socket, not ``wait_for(ws.recv(), ...)`` per message: that made a task and a timer
-        # for every event, and the clients' loop, which shares the cores with the API, spent 0.7 CPU-s
-        # on the phase's ~30k events where this spends 0.4 (docs/benchmarks.md, twenty-first session).
-        async with connect(f"{ws_url}/api/v1/jobs/{job_id}/events?after=0", additional_headers=AUTH,
-                           close_timeout=0.5) as ws:
-            async for _ in ws:
-                received[0] += 1
-
-    followers = [asyncio.create_task(follow(long_ids[i % training])) for i in range(sockets if training else 0)]
-    await asyncio.sleep(3.0 if followers else 0.0)  # the sockets have replayed and follow live
+    job_ids = [long_ids[i % training] for i in range(sockets if training else 0)]
+    followers = Followers(ws_url, job_ids, AUTH, in_clients_loop=followers_in_loop)
+    await followers.start()
+    await asyncio.sleep(3.0 if job_ids else 0.0)  # the sockets have replayed and follow live
     gets: list[float] = []
     posts: list[float] = []
     per_client = jobs // clients
@@ -187,14 +180,12 @@ async def loaded(client: HttpxClients | AiohttpClients, ws_url: str, clients: in
     rng = random.Random(0)
     await asyncio.gather(*(open_loop_user(rng.uniform(0, pace)) if pace else closed_loop_user()
                            for _ in range(clients)))
-    for follower in followers:
-        follower.cancel()  # each closes its socket on the way out
-    for outcome in await asyncio.gather(*followers, return_exceptions=True):
-        if not isinstance(outcome, asyncio.CancelledError | None):
-            raise outcome  # a socket that failed, not one this phase stopped
+    received = await followers.stop()
     for job_id in long_ids:
         await client.post(f"/api/v1/jobs/{job_id}/cancel")
-    print(f"(the {sockets} sockets received {received[0]:,} events meanwhile)")
+    where = "in the clients' event loop" if followers_in_loop else "in a process of their own"
+    print(f"(the {len(job_ids)} sockets, {where}, received {received:,} events meanwhile; "
+          f"their CPU seconds {followers.cpu_seconds:.1f})")
     return {"GET /jobs/{id}": gets, "POST /jobs": posts}
 
 
@@ -202,12 +193,12 @@ async def measure(url: str, args: argparse.Namespace, pids: dict[str, list[int]]
     client = CLIENTS[args.http](url, args.clients + 5)
     try:
         quiet = await idle(client, 200)
-        before = {name: sum(_cpu_seconds(p) for p in group) for name, group in pids.items()}
+        before = {name: sum(cpu_seconds(p) for p in group) for name, group in pids.items()}
         own, wall = time.process_time(), time.perf_counter()
         busy = await loaded(client, url.replace("http://", "ws://"), args.clients, args.jobs, args.sockets, args.pace,
-                            args.training)
+                            args.training, args.followers_in_loop)
         wall = time.perf_counter() - wall
-        used = {name: sum(_cpu_seconds(p) for p in group) - before[name] for name, group in pids.items()}
+        used = {name: sum(cpu_seconds(p) for p in group) - before[name] for name, group in pids.items()}
         used["clients (this process)"] = time.process_time() - own
         print(f"loaded phase: {wall:.1f} s; CPU seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in used.items()))
         return {"idle": quiet, "loaded": busy}
@@ -226,6 +217,9 @@ def main() -> None:
                         help="long PPO jobs the 2 workers train meanwhile (0: none, and no sockets either)")
     parser.add_argument("--http", choices=sorted(CLIENTS), default="httpx",
                         help="the clients' HTTP library (their CPU comes out of the service's 2 cores)")
+    parser.add_argument("--followers-in-loop", action="store_true",
+                        help="follow the sockets in the HTTP clients' own event loop (before the twenty-second "
+                             "session, the only way), not in a process of their own")
     parser.add_argument("--api-processes", type=int, default=1,
                         help="processes serve answers requests in (RLTRAIN_API_PROCESSES)")
     parser.add_argument("--postgres", default="",

@@ -20,6 +20,7 @@ import httpx
 from websockets.asyncio.client import connect
 
 from bench.agents import EVAL_EPISODES, EVAL_EVERY, ours
+from bench.common import cpu_seconds
 from rltrain_service.jobs.status import JobStatus
 
 SUBSCRIBERS = 10
@@ -31,16 +32,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of one process so far (Linux /proc)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return float("nan")
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _children(pid: int) -> list[int]:
@@ -124,7 +115,7 @@ def through_service(service: RunningService, seed: int,
     ws_url = service.url.replace("http://", "ws://")
     counts = [0] * SUBSCRIBERS
     received: list[float | None] = [None] * SUBSCRIBERS  # when each subscriber read the terminal status event
-    cpu_before = {name: sum(_cpu_seconds(p) for p in pids) for name, pids in processes.items()}
+    cpu_before = {name: sum(cpu_seconds(p) for p in pids) for name, pids in processes.items()}
     own_before = time.process_time()
     spec = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": budget, "seed": seed,
             "eval": {"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, "stop_on_eval_return": 475.0}
@@ -153,7 +144,7 @@ def through_service(service: RunningService, seed: int,
     if None in received:
         raise RuntimeError(f"job {job_id}: a subscriber never read the terminal status event")
     elapsed = max(received) - started
-    cpu = {name: sum(_cpu_seconds(p) for p in pids) - cpu_before[name] for name, pids in processes.items()}
+    cpu = {name: sum(cpu_seconds(p) for p in pids) - cpu_before[name] for name, pids in processes.items()}
     cpu["subscribers"] = time.process_time() - own_before
     return elapsed, min(counts) if counts else 0, cpu
 
