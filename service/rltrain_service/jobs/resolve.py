@@ -71,7 +71,8 @@ def _check_resources(spec: JobCreate, estimate: ResourceEstimate, settings: Sett
                                   f"{estimate.memory_what} would need about {gib(estimate.memory_bytes)} in the "
                                   f"worker (its {gib(WORKER_BASELINE_BYTES)} baseline included); the limit is "
                                   f"{gib(settings.max_job_memory_bytes)} (max_job_memory_bytes)")
-    checkpoint_limit = min(settings.max_checkpoint_bytes, max_blob_bytes(settings.resolved_database_url()))
+    # The URL's backend is all that counts: the default (SQLite in the data dir) need not be resolved on disk.
+    checkpoint_limit = min(settings.max_checkpoint_bytes, max_blob_bytes(settings.database_url or "sqlite://"))
     if estimate.checkpoint_bytes > checkpoint_limit:
         raise ValidationFailed.at(["hyperparameters", estimate.checkpoint_field],
                                   f"a checkpoint would be about {gib(estimate.checkpoint_bytes)}; the database takes "
