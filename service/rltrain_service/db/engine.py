@@ -324,14 +324,8 @@ POSTGRES_MAX_BLOB_BYTES = 2**30 - 1
 @functools.lru_cache(maxsize=8)
 def max_blob_bytes(url: str) -> int:
     """The largest checkpoint the database can store in one value: SQLite's length limit as built
-    (1,000,000,000 bytes by default), or PostgreSQL's 1 GiB. Every submission asks: the answer is the
-    backend's, kept once found (finding SQLite's opens a connection)."""
-    return _max_blob_bytes(make_url(url).get_backend_name())
-
-
-@functools.cache
-def _max_blob_bytes(backend: str) -> int:
-    if backend != "sqlite":
+    (1,000,000,000 bytes by default), or PostgreSQL's 1 GiB."""
+    if make_url(url).get_backend_name() != "sqlite":
         return POSTGRES_MAX_BLOB_BYTES
     connection = sqlite3.connect(":memory:")
     try:

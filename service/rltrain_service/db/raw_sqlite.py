@@ -103,7 +103,7 @@ def _driver(session: Session) -> tuple[Connection, sqlite3.Connection | None]:
     held = session.info.get(_HELD)
     if held is not None and held[0] is session.get_transaction() and held[1] is session.get_nested_transaction():
         return held[2], held[3]
-    connection = session.connection()
+    connection = session.connection()  # begins the transaction (or emits the savepoint) if not yet begun
     raw = None if PLAIN or connection.dialect.name != "sqlite" or _watched(connection) else (
         connection.connection.driver_connection)
     session.info[_HELD] = (session.get_transaction(), session.get_nested_transaction(), connection, raw)
