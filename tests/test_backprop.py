@@ -46,6 +46,33 @@ def test_relus_backward_kernel_equals_the_written_formula(shape):
     assert torch.equal(got, grad * (h > 0)) and bool((got[h == 0] == 0).all())
 
 
+@pytest.mark.parametrize("shape", [(1,), (256, 64), (4, 256, 32), (3, 5, 33)])
+def test_the_fast_tanh_is_torchs_tanh_to_float32_rounding(shape):
+    """``tanh_`` (numpy's kernel, the fast path) against ``torch.tanh`` (the readable reference), within
+    float32's epsilon relative to the value, over the range a layer's pre-activation takes, saturation
+    and signed zeros included."""
+    torch.manual_seed(len(shape))
+    x = torch.randn(shape) * 4
+    x.view(-1)[0] = -0.0
+    want = torch.tanh(x)
+    got = backprop.tanh_(x.clone())
+    assert got.dtype == torch.float32 and got.shape == want.shape
+    ulp = torch.finfo(torch.float32).eps * want.abs().clamp(min=torch.finfo(torch.float32).tiny)
+    assert bool(((got - want).abs() <= ulp).all())
+    assert torch.equal(torch.signbit(got), torch.signbit(want))
+    assert bool((got.abs() <= 1).all())
+
+
+def test_the_fast_tanh_works_in_place_and_leaves_other_tensors_to_torch():
+    h = torch.randn(7, 5)
+    assert backprop.tanh_(h) is h  # a layer's fresh output, overwritten
+    others = (torch.randn(5, 7).t(), torch.randn(7, 5, dtype=torch.float64), torch.randn(3, requires_grad=True) * 1)
+    for other in others:
+        want = torch.tanh(other.detach())
+        got = backprop.tanh_(other)
+        torch.testing.assert_close(got.detach(), want, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
 @pytest.mark.parametrize("options", [
     {},

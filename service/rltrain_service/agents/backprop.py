@@ -16,10 +16,28 @@ every call would cost more than a small layer).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
 Layers = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+def tanh_(h: torch.Tensor) -> torch.Tensor:
+    """``torch.tanh(h)``, computed in place: by numpy's vectorised kernel on a contiguous float32 CPU
+    tensor, by torch otherwise. torch 2.13's CPU ``tanh`` runs one element at a time, about 3 ns each on
+    these machines (24 us for a (256, 64) batch, where the matrix product before it takes 13 us); numpy's
+    takes a sixth of that, and is within one unit in the last place of torch's (the readable reference;
+    ``tests/test_backprop.py`` holds them to it). ``h`` must be the caller's own (a layer's fresh output)."""
+    if h.device.type == "cpu" and h.dtype == torch.float32 and h.is_contiguous() and not h.requires_grad:
+        values = h.numpy()
+        np.tanh(values, out=values)
+        return h
+    return torch.tanh_(h)
+
+
+def _activation(h: torch.Tensor, activation: str) -> torch.Tensor:
+    return tanh_(h) if activation == "tanh" else torch.relu(h)
 
 
 def linear_layers(net: nn.Sequential) -> Layers:
@@ -36,7 +54,7 @@ def forward(layers: Layers, x: torch.Tensor, activation: str) -> tuple[torch.Ten
         inputs.append(h)
         h = torch.addmm(bias, h, weight.t())
         if i < last:
-            h = torch.tanh(h) if activation == "tanh" else torch.relu(h)
+            h = _activation(h, activation)
     return h, inputs
 
 
@@ -88,7 +106,7 @@ def forward_packed(layers: Layers, x: torch.Tensor, activation: str,
         else:
             h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
         if i < last:
-            h = torch.tanh(h) if activation == "tanh" else torch.relu(h)
+            h = _activation(h, activation)
     return h, inputs
 
 
