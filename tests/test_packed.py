@@ -195,6 +195,54 @@ def test_packed_adam_equals_torch_adam_and_skips_inactive_seeds():
         torch.testing.assert_close(state[0]["exp_avg"], theirs[0]["exp_avg"], rtol=1e-6, atol=1e-8)
 
 
+def test_packed_adam_in_place_equals_its_reference_bit_for_bit():
+    """``adam_step`` (in place, the fast path) against ``adam_reference`` (expressions): the same
+    parameters, moments and step counts bit for bit, over steps where some seeds rest, and gradients of
+    every scale, tiny ones included."""
+    hp = {"hidden_sizes": [16, 16]}
+    fast, reference = (PackedActorCritic([run.agent for run in solo_runs([spec(s, hyperparameters=hp)
+                                                                           for s in range(3)])]) for _ in range(2))
+    assert torch.equal(fast.flat, reference.flat)
+    g = torch.Generator().manual_seed(0)
+    for step in range(6):
+        grads = torch.randn(fast.flat.shape, generator=g) * torch.logspace(-20, 1, fast.flat.shape[1])
+        active = torch.tensor([True, step % 2 == 0, step != 1])
+        lr = torch.tensor([1e-3, 3e-4, 2e-3])
+        fast.adam_step(grads.clone(), lr, active, 0.5, (0.9, 0.999), 1e-5)
+        reference.adam_reference(grads.clone(), lr, active, 0.5, (0.9, 0.999), 1e-5)
+        for mine, theirs in ((fast.flat, reference.flat), (fast.exp_avg, reference.exp_avg),
+                             (fast.exp_avg_sq, reference.exp_avg_sq), (fast.steps, reference.steps)):
+            assert torch.equal(mine, theirs), step
+    assert fast.steps.tolist() == [6.0, 3.0, 5.0]
+    # The seeds' own models and optimizers still see the packed buffers (views, not copies).
+    first = next(iter(fast.agents[1].model.parameters()))
+    assert first.data_ptr() == fast.params[0][1].data_ptr()
+
+
+def test_a_pack_of_wide_networks_does_not_churn_the_heap():
+    """Three 256x256 seeds' update once faulted in 6.7 million pages (its Adam made a dozen fresh
+    (S, P) tensors a step, and glibc unmapped each) and ran 7x slower than one seed alone."""
+    import resource
+
+    hp = {"n_envs": 8, "n_steps": 16, "batch_size": 8, "hidden_sizes": [256, 256], "n_epochs": 2}
+    runs = solo_runs([spec(seed, hyperparameters=hp) for seed in range(3)])
+    model = PackedActorCritic([run.agent for run in runs])
+    S, T = 3, 8 * 16
+    g = torch.Generator().manual_seed(0)
+    rollout = Rollout(torch.randn(S, T, 4, generator=g), torch.randint(0, 2, (S, T), generator=g),
+                      -torch.rand(S, T, generator=g), torch.randn(S, T, generator=g),
+                      torch.randn(S, T, generator=g), torch.randn(S, T, generator=g), torch.ones(S, T))
+    fixed = (torch.full((S, 1), 0.2), torch.full((S,), 1e-4), torch.ones(S, dtype=torch.bool))
+    shuffles = [torch.Generator().manual_seed(s) for s in range(S)]
+    update_packed(model, runs[0].agent.hp, rollout, *fixed, shuffles)  # warm: buffers, allocator
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    update_packed(model, runs[0].agent.hp, rollout, *fixed, shuffles)  # 32 minibatch steps
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    # One step's temporaries are about 12 x 1.6 MB (400 pages each); faulting them all in again each
+    # step would be ~150,000 faults here.
+    assert faults < 20_000, f"{faults} page faults in 32 minibatch steps"
+
+
 @pytest.mark.parametrize("env, env_kwargs, merged", [
     ("CartPole-v1", {}, True),  # the seeds' envs step as one CartPoleVectorEnv (packed.merged_cartpole)
     ("CartPole-v1", {"max_episode_steps": 12}, True),  # episodes cut by the time limit too

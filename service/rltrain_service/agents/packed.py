@@ -118,6 +118,10 @@ class PackedActorCritic:
     def _bind(self) -> None:
         """Point every seed's model parameters and Adam state at its row of the packed buffers."""
         self.params = self._views(self.flat)
+        self._scratch = torch.empty_like(self.flat)  # adam_step's working buffer
+        #: Where ``_minibatch_gradients`` puts each minibatch's gradient (for ``adam_step``, which
+        #: overwrites it): one buffer for the pack's life, not a fresh (S, P) tensor each step.
+        self.gradients = torch.empty_like(self.flat)
         self.actor_layers = [(self.params[w], self.params[b]) for w, b in self.actor_index]
         self.critic_layers = [(self.params[w], self.params[b]) for w, b in self.critic_index]
         self.log_std = self.params[self.log_std_index] if self.log_std_index is not None else None
@@ -176,7 +180,40 @@ class PackedActorCritic:
     def adam_step(self, grads: torch.Tensor, lr: torch.Tensor, active: torch.Tensor, max_grad_norm: float,
                   betas: tuple[float, float], eps: float) -> None:
         """Clip each seed's gradient to its global norm, then Adam (torch's update rule) for the seeds in
-        ``active``; the others' parameters and moments are left as they were."""
+        ``active``; the others' parameters and moments are left as they were. ``grads`` is the caller's
+        own and is overwritten.
+
+        Every step works in place, on the packed buffers and on ``grads``: written as expressions, each
+        made a fresh ``(S, P)`` tensor (1.6 MB for three 256x256 seeds, a dozen a step), and glibc handed
+        each one back to the kernel and faulted its pages in again for the next: 6.7 million page faults
+        and 34 s for 2,048 steps of three such seeds, against 4.7 s for one alone (the gradient itself
+        comes in ``gradients``, a buffer of the pack's for the same reason). ``adam_reference`` is
+        the same rule as expressions (the readable reference), and ``tests/test_packed.py`` holds the two
+        equal bit for bit."""
+        beta1, beta2 = betas
+        norm = torch.linalg.vector_norm(grads, dim=1, keepdim=True)
+        grads.mul_(torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0))
+        steps = self.steps + active
+        bias1 = (1 - beta1 ** steps).unsqueeze(1)
+        bias2 = (1 - beta2 ** steps).unsqueeze(1)
+        resting = torch.nonzero(~active).squeeze(1)
+        kept = [buffer.index_select(0, resting) for buffer in (self.flat, self.exp_avg, self.exp_avg_sq)]
+        scratch = self._scratch
+        self.exp_avg.lerp_(grads, 1 - beta1)
+        torch.mul(grads, 1 - beta2, out=scratch).mul_(grads)
+        self.exp_avg_sq.mul_(beta2).add_(scratch)
+        torch.sqrt(self.exp_avg_sq, out=scratch).div_(bias2.sqrt()).add_(eps)  # the denominator
+        torch.mul(lr.unsqueeze(1) / bias1, self.exp_avg, out=grads).div_(scratch)
+        self.flat.sub_(grads)
+        if resting.numel():
+            for buffer, rows in zip((self.flat, self.exp_avg, self.exp_avg_sq), kept, strict=True):
+                buffer.index_copy_(0, resting, rows)
+        self.steps.copy_(steps)
+
+    def adam_reference(self, grads: torch.Tensor, lr: torch.Tensor, active: torch.Tensor, max_grad_norm: float,
+                       betas: tuple[float, float], eps: float) -> None:
+        """``adam_step`` written as expressions: the readable reference, kept for the test that holds
+        ``adam_step`` equal to it."""
         beta1, beta2 = betas
         norm = torch.linalg.vector_norm(grads, dim=1, keepdim=True)
         grads = grads * torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0)
@@ -188,14 +225,9 @@ class PackedActorCritic:
         denom = exp_avg_sq.sqrt() / bias2.sqrt() + eps
         updated = self.flat - (lr.unsqueeze(1) / bias1) * exp_avg / denom
         keep = active.unsqueeze(1)
-        if bool(active.all()):
-            self.flat.copy_(updated)
-            self.exp_avg.copy_(exp_avg)
-            self.exp_avg_sq.copy_(exp_avg_sq)
-        else:
-            self.flat.copy_(torch.where(keep, updated, self.flat))
-            self.exp_avg.copy_(torch.where(keep, exp_avg, self.exp_avg))
-            self.exp_avg_sq.copy_(torch.where(keep, exp_avg_sq, self.exp_avg_sq))
+        self.flat.copy_(torch.where(keep, updated, self.flat))
+        self.exp_avg.copy_(torch.where(keep, exp_avg, self.exp_avg))
+        self.exp_avg_sq.copy_(torch.where(keep, exp_avg_sq, self.exp_avg_sq))
         self.steps.copy_(steps)
 
 
@@ -375,7 +407,7 @@ def _minibatch_gradients(model: PackedActorCritic, hp: Any, obs, actions, old_lo
     ordered: list[torch.Tensor] = [parts[0]] * len(parts)
     for position, part in zip(model.gradient_order, parts, strict=True):
         ordered[position] = part.reshape(S, -1)
-    return grads.terms, torch.cat(ordered, dim=1)
+    return grads.terms, torch.cat(ordered, dim=1, out=model.gradients)
 
 
 def take_global_generator(agent: PPO) -> None:
