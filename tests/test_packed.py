@@ -168,7 +168,11 @@ def test_an_update_of_many_small_minibatches_leaves_the_heap_as_it_found_it():
     assert grown < 100, f"the update left {grown:.0f} MiB more resident"
 
 
-def test_packed_adam_equals_torch_adam_and_skips_inactive_seeds():
+@pytest.mark.parametrize("max_grad_norm", [0.5, 1e9])
+def test_packed_adam_equals_torch_adam_and_skips_inactive_seeds(max_grad_norm):
+    """With clipping out of play (1e9) a packed seed's Adam step is its solo step bit for bit (the same
+    fused kernel on the same numbers); where clipping bites, the norm rounds differently (module
+    docstring, point 2)."""
     torch.manual_seed(0)
     specs = [spec(seed) for seed in (0, 1)]
     solo, packed_runs = solo_runs(specs), solo_runs(specs)
@@ -182,23 +186,29 @@ def test_packed_adam_equals_torch_adam_and_skips_inactive_seeds():
             if active[s]:
                 for p, g in zip(run.agent.parameters, grads[s], strict=True):
                     p.grad = g.clone()
-                clipped_adam_step(run.agent.optimizer, run.agent.parameters, 0.5)
+                clipped_adam_step(run.agent.optimizer, run.agent.parameters, max_grad_norm)
         flat = torch.stack([torch.cat([g.reshape(-1) for g in gs]) for gs in grads])
-        model.adam_step(flat, torch.tensor([1e-3, 1e-3]), active, 0.5, (0.9, 0.999), 1e-5)
+        model.adam_step(flat, torch.tensor([1e-3, 1e-3], dtype=torch.float64), active, max_grad_norm, (0.9, 0.999),
+                        1e-5)
+    exact = max_grad_norm > 1e6
     for alone, run in zip(solo, packed_runs, strict=True):
         for mine, theirs in zip(run.agent.model.parameters(), alone.agent.model.parameters(), strict=True):
+            if exact:
+                assert torch.equal(mine, theirs)
             torch.testing.assert_close(mine, theirs, rtol=1e-6, atol=1e-7)
         # The packed seed's optimizer state is its own torch Adam's: its checkpoints hold it.
         state = run.agent.optimizer.state_dict()["state"]
         theirs = alone.agent.optimizer.state_dict()["state"]
         assert float(state[0]["step"]) == float(theirs[0]["step"])
+        if exact:
+            assert torch.equal(state[0]["exp_avg_sq"], theirs[0]["exp_avg_sq"])
         torch.testing.assert_close(state[0]["exp_avg"], theirs[0]["exp_avg"], rtol=1e-6, atol=1e-8)
 
 
-def test_packed_adam_in_place_equals_its_reference_bit_for_bit():
-    """``adam_step`` (in place, the fast path) against ``adam_reference`` (expressions): the same
-    parameters, moments and step counts bit for bit, over steps where some seeds rest, and gradients of
-    every scale, tiny ones included."""
+def test_packed_adam_equals_its_reference_and_skips_resting_seeds():
+    """``adam_step`` (torch's fused kernel per seed, the fast path) against ``adam_reference`` (the rule
+    as expressions over the packed buffers), over steps where some seeds rest, and gradients of every
+    scale."""
     hp = {"hidden_sizes": [16, 16]}
     fast, reference = (PackedActorCritic([run.agent for run in solo_runs([spec(s, hyperparameters=hp)
                                                                            for s in range(3)])]) for _ in range(2))
@@ -207,16 +217,20 @@ def test_packed_adam_in_place_equals_its_reference_bit_for_bit():
     for step in range(6):
         grads = torch.randn(fast.flat.shape, generator=g) * torch.logspace(-20, 1, fast.flat.shape[1])
         active = torch.tensor([True, step % 2 == 0, step != 1])
-        lr = torch.tensor([1e-3, 3e-4, 2e-3])
+        lr = torch.tensor([1e-3, 3e-4, 2e-3], dtype=torch.float64)
+        before = fast.flat.clone()
         fast.adam_step(grads.clone(), lr, active, 0.5, (0.9, 0.999), 1e-5)
         reference.adam_reference(grads.clone(), lr, active, 0.5, (0.9, 0.999), 1e-5)
-        for mine, theirs in ((fast.flat, reference.flat), (fast.exp_avg, reference.exp_avg),
-                             (fast.exp_avg_sq, reference.exp_avg_sq), (fast.steps, reference.steps)):
-            assert torch.equal(mine, theirs), step
+        assert torch.equal(fast.flat[~active], before[~active])
+        torch.testing.assert_close(fast.flat, reference.flat, rtol=1e-6, atol=1e-7)
+        for mine, theirs in ((fast.exp_avg, reference.exp_avg), (fast.exp_avg_sq, reference.exp_avg_sq)):
+            torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-30)
+        assert torch.equal(fast.steps, reference.steps)
     assert fast.steps.tolist() == [6.0, 3.0, 5.0]
     # The seeds' own models and optimizers still see the packed buffers (views, not copies).
     first = next(iter(fast.agents[1].model.parameters()))
     assert first.data_ptr() == fast.params[0][1].data_ptr()
+    assert fast.agents[1].optimizer.state[first]["step"].data_ptr() == fast.steps[1].data_ptr()
 
 
 def test_a_pack_of_wide_networks_does_not_churn_the_heap():

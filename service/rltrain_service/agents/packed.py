@@ -31,8 +31,10 @@ bit, on CartPole and on Pendulum). The update is not, for two reasons:
    last minibatch of an epoch has a different size per seed. The packed update pads it to the longest
    with masked samples, and sums over a padded minibatch round differently from sums over the
    unpadded one.
-2. The optimizer is Adam written out over the packed buffer (torch's fused kernel takes one learning
-   rate per call, and each seed has its own), which rounds differently from the fused kernel.
+2. Each seed's gradient is clipped by its norm taken over the packed row in one reduction, where the
+   solo run takes the norm of the per-parameter norms; when clipping bites, the two round apart. (Adam
+   itself is the solo run's fused kernel, called on the seed's rows: with the same gradient it gives
+   the same numbers, ``tests/test_packed.py``.)
 
 The difference after one update is at float32 rounding (the tests bound it). As in any RL run, such a
 difference grows over training until a seed's trajectory parts from its solo one; the packed seeds
@@ -115,13 +117,21 @@ class PackedActorCritic:
         n = buffer.shape[0]
         return [buffer[:, a:b].view(n, *shape) for (a, b), shape in zip(self.bounds, self.shapes, strict=True)]
 
+    def _per_seed(self, buffer: torch.Tensor) -> list[list[torch.Tensor]]:
+        """Each seed's row of a packed buffer, as views shaped as its parameters."""
+        views = self._views(buffer)
+        return [[view[s] for view in views] for s in range(buffer.shape[0])]
+
     def _bind(self) -> None:
         """Point every seed's model parameters and Adam state at its row of the packed buffers."""
         self.params = self._views(self.flat)
-        self._scratch = torch.empty_like(self.flat)  # adam_step's working buffer
         #: Where ``_minibatch_gradients`` puts each minibatch's gradient (for ``adam_step``, which
         #: overwrites it): one buffer for the pack's life, not a fresh (S, P) tensor each step.
         self.gradients = torch.empty_like(self.flat)
+        self._gradient_views = self._per_seed(self.gradients)
+        exp_avg_rows, exp_avg_sq_rows = self._per_seed(self.exp_avg), self._per_seed(self.exp_avg_sq)
+        self._seed_views = [([p[s] for p in self.params], exp_avg_rows[s], exp_avg_sq_rows[s])
+                            for s in range(len(self.agents))]
         self.actor_layers = [(self.params[w], self.params[b]) for w, b in self.actor_index]
         self.critic_layers = [(self.params[w], self.params[b]) for w, b in self.critic_index]
         self.log_std = self.params[self.log_std_index] if self.log_std_index is not None else None
@@ -179,41 +189,40 @@ class PackedActorCritic:
     @torch.no_grad()
     def adam_step(self, grads: torch.Tensor, lr: torch.Tensor, active: torch.Tensor, max_grad_norm: float,
                   betas: tuple[float, float], eps: float) -> None:
-        """Clip each seed's gradient to its global norm, then Adam (torch's update rule) for the seeds in
-        ``active``; the others' parameters and moments are left as they were. ``grads`` is the caller's
-        own and is overwritten.
+        """Clip each seed's gradient to its global norm, then Adam for the seeds in ``active``: torch's
+        fused kernel, the one each seed's solo run steps with (``common.clipped_adam_step``), called once
+        per seed on its rows of the packed buffers (the kernel takes one learning rate per call). The
+        other seeds' parameters, moments and step counts are left as they were. ``grads`` is the
+        caller's own and is overwritten. ``lr``: each seed's learning rate, float64 (the solo run's is a
+        Python float: rounded to float32 first, the kernel's step would differ).
 
-        Every step works in place, on the packed buffers and on ``grads``: written as expressions, each
-        made a fresh ``(S, P)`` tensor (1.6 MB for three 256x256 seeds, a dozen a step), and glibc handed
-        each one back to the kernel and faulted its pages in again for the next: 6.7 million page faults
-        and 34 s for 2,048 steps of three such seeds, against 4.7 s for one alone (the gradient itself
-        comes in ``gradients``, a buffer of the pack's for the same reason). ``adam_reference`` is
-        the same rule as expressions (the readable reference), and ``tests/test_packed.py`` holds the two
-        equal bit for bit."""
+        Nothing here makes an ``(S, P)`` tensor: written as expressions (``adam_reference``, the readable
+        reference; ``tests/test_packed.py`` holds the two equal to float32 rounding), a step made a dozen,
+        1.6 MB each for three 256x256 seeds, and glibc unmapped each one and faulted its pages in again
+        for the next (6.7 million page faults and 34 s for 2,048 steps of three such seeds, against 4.7 s
+        for one alone). The gradient itself comes in ``gradients``, a buffer of the pack's."""
+        kernel = getattr(torch, "_fused_adam_", None)
+        if kernel is None:  # a torch without the kernel
+            self.adam_reference(grads, lr, active, max_grad_norm, betas, eps)
+            return
         beta1, beta2 = betas
         norm = torch.linalg.vector_norm(grads, dim=1, keepdim=True)
         grads.mul_(torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0))
-        steps = self.steps + active
-        bias1 = (1 - beta1 ** steps).unsqueeze(1)
-        bias2 = (1 - beta2 ** steps).unsqueeze(1)
-        resting = torch.nonzero(~active).squeeze(1)
-        kept = [buffer.index_select(0, resting) for buffer in (self.flat, self.exp_avg, self.exp_avg_sq)]
-        scratch = self._scratch
-        self.exp_avg.lerp_(grads, 1 - beta1)
-        torch.mul(grads, 1 - beta2, out=scratch).mul_(grads)
-        self.exp_avg_sq.mul_(beta2).add_(scratch)
-        torch.sqrt(self.exp_avg_sq, out=scratch).div_(bias2.sqrt()).add_(eps)  # the denominator
-        torch.mul(lr.unsqueeze(1) / bias1, self.exp_avg, out=grads).div_(scratch)
-        self.flat.sub_(grads)
-        if resting.numel():
-            for buffer, rows in zip((self.flat, self.exp_avg, self.exp_avg_sq), kept, strict=True):
-                buffer.index_copy_(0, resting, rows)
-        self.steps.copy_(steps)
+        rates = lr.tolist()
+        gradients = self._gradient_views if grads is self.gradients else self._per_seed(grads)
+        for s in torch.nonzero(active).squeeze(1).tolist():
+            params, exp_avg, exp_avg_sq = self._seed_views[s]
+            step = self.steps[s]  # the seed's own optimizer state holds this view, once per parameter
+            step.add_(1)
+            # Parameter by parameter, as alone: the kernel rounds a tensor's last few elements (its
+            # vector loop's remainder) differently from the rest.
+            kernel(params, gradients[s], exp_avg, exp_avg_sq, [], [step] * len(params), amsgrad=False,
+                   lr=rates[s], beta1=beta1, beta2=beta2, weight_decay=0.0, eps=eps, maximize=False)
 
     def adam_reference(self, grads: torch.Tensor, lr: torch.Tensor, active: torch.Tensor, max_grad_norm: float,
                        betas: tuple[float, float], eps: float) -> None:
-        """``adam_step`` written as expressions: the readable reference, kept for the test that holds
-        ``adam_step`` equal to it."""
+        """``adam_step`` written as expressions (torch's Adam rule over the packed buffers): the readable
+        reference, and the path of a torch without the fused kernel."""
         beta1, beta2 = betas
         norm = torch.linalg.vector_norm(grads, dim=1, keepdim=True)
         grads = grads * torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0)
@@ -569,7 +578,8 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
             _run_pending_evaluations(model, lanes, ctxs)
             updating = torch.tensor([not ctx.stop_requested for ctx in ctxs])
             if bool(updating.any()):
-                stats = update_packed(model, hp, rollout, torch.tensor(clip).unsqueeze(1), torch.tensor(lr),
+                rates = torch.tensor(lr, dtype=torch.float64)  # as alone, not rounded to float32 first
+                stats = update_packed(model, hp, rollout, torch.tensor(clip).unsqueeze(1), rates,
                                       updating, [lane.shuffling for lane in lanes])
                 for ctx, rate, clip_s, values in zip(ctxs, lr, clip, stats, strict=True):
                     if values is not None:
