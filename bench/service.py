@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -70,7 +71,8 @@ class RunningService:
 def running_service(workers: int = 1, extra_env: dict[str, str] | None = None,
                     database_url: str | None = None) -> Iterator[RunningService]:
     """``rltrain serve`` on a fresh SQLite file (or ``database_url``, which should be empty) and a free port,
-    with its worker warm."""
+    with its worker warm. Its data dir is removed afterwards, unless ``RLTRAIN_BENCH_KEEP_DATA`` is set
+    (then its path is printed: its database says what each job did)."""
     data_dir = tempfile.mkdtemp(prefix="rltrain-bench-")
     port = _free_port()
     env = {**os.environ, "RLTRAIN_DATA_DIR": data_dir, "RLTRAIN_API_KEY": KEY, **(extra_env or {})}
@@ -105,6 +107,10 @@ def running_service(workers: int = 1, extra_env: dict[str, str] | None = None,
         http.close()
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)
+        if os.environ.get("RLTRAIN_BENCH_KEEP_DATA"):
+            print(f"the service's data dir is kept: {data_dir}", file=sys.stderr)
+        else:
+            shutil.rmtree(data_dir, ignore_errors=True)
 
 
 def through_service(service: RunningService, seed: int,
