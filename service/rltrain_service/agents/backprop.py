@@ -26,9 +26,9 @@ Layers = list[tuple[torch.Tensor, torch.Tensor]]
 def tanh_(h: torch.Tensor) -> torch.Tensor:
     """``torch.tanh(h)``, computed in place: by numpy's vectorised kernel on a contiguous float32 CPU
     tensor, by torch otherwise. torch 2.13's CPU ``tanh`` runs one element at a time, about 3 ns each on
-    these machines (24 us for a (256, 64) batch, where the matrix product before it takes 13 us); numpy's
-    takes a sixth of that, and is within one unit in the last place of torch's (the readable reference;
-    ``tests/test_backprop.py`` holds them to it). ``h`` must be the caller's own (a layer's fresh output)."""
+    these machines (24 us for a (256, 32) batch, where a matrix product of it takes 13 us); numpy's takes
+    a sixth of that, and agrees with torch's (the readable reference) to float32 rounding, not bit for
+    bit (``tests/test_backprop.py`` holds them to it). ``h`` must be the caller's own (a layer's fresh output)."""
     if h.device.type == "cpu" and h.dtype == torch.float32 and h.is_contiguous() and not h.requires_grad:
         values = h.numpy()
         np.tanh(values, out=values)

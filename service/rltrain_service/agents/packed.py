@@ -129,18 +129,16 @@ class PackedActorCritic:
         #: overwrites it): one buffer for the pack's life, not a fresh (S, P) tensor each step.
         self.gradients = torch.empty_like(self.flat)
         self._gradient_views = self._per_seed(self.gradients)
-        exp_avg_rows, exp_avg_sq_rows = self._per_seed(self.exp_avg), self._per_seed(self.exp_avg_sq)
-        self._seed_views = [([p[s] for p in self.params], exp_avg_rows[s], exp_avg_sq_rows[s])
-                            for s in range(len(self.agents))]
+        #: Each seed's parameters and Adam moments, as views of its rows (what ``adam_step`` steps).
+        self._seed_views = list(zip([[p[s] for p in self.params] for s in range(len(self.agents))],
+                                    self._per_seed(self.exp_avg), self._per_seed(self.exp_avg_sq), strict=True))
         self.actor_layers = [(self.params[w], self.params[b]) for w, b in self.actor_index]
         self.critic_layers = [(self.params[w], self.params[b]) for w, b in self.critic_index]
         self.log_std = self.params[self.log_std_index] if self.log_std_index is not None else None
-        exp_avg, exp_avg_sq = self._views(self.exp_avg), self._views(self.exp_avg_sq)
-        for s, agent in enumerate(self.agents):
-            for j, param in enumerate(agent.model.parameters()):
-                param.data = self.params[j][s]
-                agent.optimizer.state[param] = {"step": self.steps[s], "exp_avg": exp_avg[j][s],
-                                                "exp_avg_sq": exp_avg_sq[j][s]}
+        for agent, step, (params, exp_avg, exp_avg_sq) in zip(self.agents, self.steps, self._seed_views, strict=True):
+            for param, value, first, second in zip(agent.model.parameters(), params, exp_avg, exp_avg_sq, strict=True):
+                param.data = value
+                agent.optimizer.state[param] = {"step": step, "exp_avg": first, "exp_avg_sq": second}
 
     def add(self, agents: list[PPO]) -> None:
         """Take more seeds into the pack (a queued seed of the group, claimed as another finished), each
