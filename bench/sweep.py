@@ -58,7 +58,16 @@ def ours(trials: int, seeds: int, timesteps: int, pack: int = 1) -> tuple[float,
                      "eval": {"every_timesteps": timesteps // EVALUATIONS, "episodes": EVAL_EPISODES}},
                 space=SPACE, n_trials=trials, method="tpe", n_seeds=seeds, max_concurrent=2,
                 pruner={"type": "median", "n_startup_trials": 5, "n_warmup_evaluations": 2}, pack=pack)
-            done = client.wait_sweep(sweep.id, timeout=6 * 3600, poll_interval=1.0)
+            done = client.sweep(sweep.id)
+            shown = None
+            while not done.is_finished:  # polled here, not with wait_sweep, to show progress on stderr
+                if done.trial_counts != shown:
+                    shown = done.trial_counts
+                    print(f"  [{time.perf_counter() - started:7.1f} s] rltrain trials {shown}", file=sys.stderr)
+                if time.perf_counter() - started > 6 * 3600:
+                    raise TimeoutError(f"sweep {sweep.id} still running after 6 h ({done.trial_counts})")
+                time.sleep(1.0)
+                done = client.sweep(sweep.id)
             wall = time.perf_counter() - started
     return wall, {"counts": done.trial_counts, "best": done.best.objective if done.best else None,
                   "best_params": done.best.hyperparameters if done.best else None}
@@ -69,11 +78,15 @@ def zoo(trials: int, timesteps: int) -> tuple[float, float | None, str]:
         command = [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo", "--env", "CartPole-v1", "-optimize",
                    "--n-trials", str(trials), "--n-timesteps", str(timesteps), "--sampler", "tpe", "--pruner",
                    "median", "--n-jobs", "2", "--log-folder", folder, "--seed", "0"]
+        log = os.path.join(tempfile.gettempdir(), "rltrain-bench-zoo.log")
+        print(f"  RL Zoo running; its output goes to {log}", file=sys.stderr)
         started = time.perf_counter()
-        done = subprocess.run(command, capture_output=True, text=True, cwd=folder,
-                              env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=6 * 3600)
+        with open(log, "w") as sink:
+            done = subprocess.run(command, stdout=sink, stderr=subprocess.STDOUT, cwd=folder,
+                                  env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=6 * 3600)
         wall = time.perf_counter() - started
-    output = done.stdout + done.stderr
+        with open(log) as source:
+            output = source.read()
     found = re.search(r"Best trial:\s*\n\s*Value:\s*([-0-9.e]+)", output)
     if done.returncode != 0 or found is None:
         return wall, None, output[-2000:]
