@@ -334,6 +334,42 @@ def test_a_seed_that_finishes_makes_room_for_the_next_one():
     assert hooks[2].returns() and hooks[2].checkpoints[-1][0] == "final"
 
 
+def test_a_pack_of_one_trains_as_alone_bit_for_bit():
+    config = spec(3, total_timesteps=4000, eval=EvalConfig(every_timesteps=2000, episodes=3))
+    alone, packed = Recorder(), Recorder()
+    expected = run_training(config, alone)
+    results = []
+    run_packed_training([config], [packed], [None], lambda i, result: results.append(result))
+    assert results[0].timesteps == expected.timesteps and results[0].best_eval_return == expected.best_eval_return
+    assert packed.returns() == alone.returns() and len(alone.returns()) > 20
+    (kind, tensors, metadata), (_, expected_tensors, expected_metadata) = packed.checkpoints[-1], alone.checkpoints[-1]
+    assert kind == "final" and tensors.keys() == expected_tensors.keys()
+    for name, value in expected_tensors.items():  # weights, Adam's moments and steps, the random streams
+        assert np.array_equal(tensors[name], value), name
+    assert metadata["state"] == expected_metadata["state"]
+
+
+def test_the_last_seed_of_a_pack_goes_on_alone():
+    short, long = spec(0, total_timesteps=1500), spec(1, total_timesteps=6000)
+    hooks = [Recorder(), Recorder()]
+    results = {}
+    run_packed_training([short, long], hooks, [None, None], lambda i, result: results.update({i: result}))
+    assert sorted(results) == [0, 1] and results[1].timesteps >= 6000 > 1500 * 2 > results[0].timesteps
+    _, tensors, metadata = hooks[1].checkpoints[-1]
+    assert metadata["context"]["timesteps"] >= 6000 and hooks[1].returns()
+    # Adam's step count goes on once per minibatch, alone as packed: one count per parameter again, all
+    # equal, and no more than the updates' minibatches (a count shared by the parameters would have
+    # grown by their number at every step alone).
+    steps = {float(v) for name, v in tensors.items() if name.startswith("state.optimizer.") and name.endswith(".step")}
+    updates = sum(1 for kind, _, _ in hooks[1].metrics if kind == "train")
+    hp = long.hyperparameters
+    most = updates * hp["n_epochs"] * -(-hp["n_envs"] * hp["n_steps"] // hp["batch_size"])
+    assert len(steps) == 1 and updates < steps.pop() <= most
+    # Its checkpoint resumes as any other.
+    again = run_training(long.model_copy(update={"total_timesteps": 7000}), Recorder(), (tensors, metadata))
+    assert again.timesteps >= 7000
+
+
 def test_a_packed_checkpoint_resumes_alone_and_packed():
     specs = [spec(seed, total_timesteps=3000) for seed in (0, 1)]
     hooks = [Recorder() for _ in specs]
@@ -351,8 +387,9 @@ def test_a_packed_checkpoint_resumes_alone_and_packed():
     again = Recorder()
     run_packed_training([longer], [again], [(tensors, metadata)], lambda i, r: None)
     assert again.checkpoints[-1][2]["context"]["timesteps"] >= 4000
-    # Both continued the same sampling stream from the checkpoint: their first episodes agree.
-    assert again.returns()[:3] == alone.returns()[:3]
+    # Both continued the same sampling stream from the checkpoint; a pack of one trains on the solo
+    # path, so every episode agrees.
+    assert again.returns() == alone.returns()
 
 
 # Through the service: real serve, real workers.

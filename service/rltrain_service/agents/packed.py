@@ -17,7 +17,8 @@ reference this follows step for step):
 - its own optimizer state (Adam's moments and step count), its own learning-rate and clip-range
   schedule (each seed's budget runs on its own step count) and its own gradient clipping;
 - its own end: a seed leaves the pack when its run is done (solved, budget spent, stopped), and the
-  others carry on without it (a seed of the group still queued may take its place: ``refill``).
+  others carry on without it (a seed of the group still queued may take its place: ``refill``); the
+  last one left, with no seed to take the others' places, trains on on its solo path (``go_on_alone``).
 
 Each seed's ``PPO`` agent stays the one its checkpoints, evaluations and ``predict`` go through: its
 parameters and Adam moments are views of its row of the packed buffers, so a packed seed's checkpoint
@@ -565,6 +566,15 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
     try:
         while lanes:
             assert model is not None
+            if len(lanes) == 1:  # nothing left to pack it with: its own path is faster than a pack of one
+                alone = lanes[0]
+                go_on_alone(alone.agent, alone.collector, alone.sampling, alone.shuffling)
+                alone.collector.envs.close()
+                lanes = []
+                on_done(alone.position)
+                lanes = [made for made in (lane(*given) for given in (refill(1) if refill else [])) if made]
+                model = PackedActorCritic([j.agent for j in lanes]) if lanes else None
+                continue
             ctxs = [lane.collector.ctx for lane in lanes]
             remaining = [1.0 - ctx.budget_used for ctx in ctxs]
             lr = [hp.learning_rate * (r if hp.anneal_lr else 1.0) for r in remaining]
@@ -604,6 +614,30 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
     finally:
         for current in lanes:
             current.collector.envs.close()
+
+
+def go_on_alone(agent: PPO, collector: VectorCollector, sampling: torch.Generator,
+                shuffling: torch.Generator) -> None:
+    """Train a pack's last seed to its end on ``PPO.learn``'s own path (``PPO.train_from``), from where the
+    pack left it: its environments (``collector``), its shuffling generator, and its sampling stream, which
+    goes on in torch's global generator as alone (and so in its checkpoints). A pack of one seed cost
+    about 1.45x its solo run (docs/benchmarks.md, thirteenth session). Its parameters and Adam state,
+    views of the pack's buffers until now, become tensors of their own again, as alone: trained on
+    parameters that are views part-way into one buffer, a solo run's weights differed from its own in
+    the last bit after one update (some CPU kernel rounds by where a tensor starts; the fused Adam step
+    and the products of the networks' shapes, tried alone, do not), and the step count is one tensor the
+    pack shares between a seed's parameters. So a pack of one that has not stepped yet trains as
+    ``run_training`` does, bit for bit (``tests/test_packed.py``)."""
+    ctx = collector.ctx
+    for param in agent.model.parameters():
+        param.data = param.data.clone()
+        state = agent.optimizer.state.get(param)
+        if state:
+            agent.optimizer.state[param] = {name: value.clone() for name, value in state.items()}
+    torch.set_rng_state(sampling.get_state())
+    agent.torch_generator = None
+    ctx.defer_evaluations = False
+    agent.train_from(ctx, collector, shuffling)
 
 
 def _run_pending_evaluations(model: PackedActorCritic, lanes: list[_Lane], ctxs: list[TrainingContext]) -> None:

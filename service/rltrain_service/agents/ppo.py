@@ -86,10 +86,17 @@ class PPO(ActorCriticAgent):
             raise ValueError("n_steps: n_envs * n_steps may be at most 1,000,000")
 
     def learn(self, ctx: TrainingContext) -> None:
-        hp, model = self.hp, self.model
-        envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, hp.n_envs)
-        collector = VectorCollector(envs, model, ctx, ctx.env_seed(self.seed))
-        generator = torch.Generator().manual_seed(self.seed)
+        envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, self.hp.n_envs)
+        try:
+            self.train_from(ctx, VectorCollector(envs, self.model, ctx, ctx.env_seed(self.seed)),
+                       torch.Generator().manual_seed(self.seed))
+        finally:
+            envs.close()
+
+    def train_from(self, ctx: TrainingContext, collector: VectorCollector, generator: torch.Generator) -> None:
+        """``learn``'s loop, from where ``collector`` (its environments) and ``generator`` (the minibatch
+        shuffling) are: also how a pack's last seed goes on alone (``agents/packed.py``)."""
+        hp = self.hp
         while not ctx.done:
             remaining = 1.0 - ctx.budget_used
             lr = hp.learning_rate * (remaining if hp.anneal_lr else 1.0)
@@ -100,7 +107,6 @@ class PPO(ActorCriticAgent):
                 break
             stats = self._update(rollout, clip, generator)
             ctx.log_train(learning_rate=lr, clip_range=clip, **stats)
-        envs.close()
 
     def _update(self, rollout, clip: float, generator: torch.Generator) -> dict[str, float]:
         hp, model = self.hp, self.model
