@@ -621,12 +621,12 @@ def go_on_alone(agent: PPO, collector: VectorCollector, sampling: torch.Generato
     """Train a pack's last seed to its end on ``PPO.learn``'s own path (``PPO.train_from``), from where the
     pack left it: its environments (``collector``), its shuffling generator, and its sampling stream, which
     goes on in torch's global generator as alone (and so in its checkpoints). A pack of one seed cost
-    about 1.45x its solo run (docs/benchmarks.md, thirteenth session). Its parameters and Adam state,
+    1.2x its solo run (docs/benchmarks.md, twenty-fourth session). Its parameters and Adam state,
     views of the pack's buffers until now, become tensors of their own again, as alone: trained on
     parameters that are views part-way into one buffer, a solo run's weights differed from its own in
-    the last bit after one update (some CPU kernel rounds by where a tensor starts; the fused Adam step
-    and the products of the networks' shapes, tried alone, do not), and the step count is one tensor the
-    pack shares between a seed's parameters. So a pack of one that has not stepped yet trains as
+    the last bit after one update (the value head's one-output product takes a matrix-vector kernel that
+    rounds by where the weight starts in memory: seen on batches of 1 and 33 rows), and the step count is
+    one tensor the pack shares between a seed's parameters. So a pack of one that has not stepped yet trains as
     ``run_training`` does, bit for bit (``tests/test_packed.py``)."""
     ctx = collector.ctx
     for param in agent.model.parameters():
