@@ -18,7 +18,7 @@ reference this follows step for step):
   schedule (each seed's budget runs on its own step count) and its own gradient clipping;
 - its own end: a seed leaves the pack when its run is done (solved, budget spent, stopped), and the
   others carry on without it (a seed of the group still queued may take its place: ``refill``); the
-  last one left, with no seed to take the others' places, trains on on its solo path (``go_on_alone``).
+  last one left, with no seed to take the others' places, goes on along its solo path (``go_on_alone``).
 
 Each seed's ``PPO`` agent stays the one its checkpoints, evaluations and ``predict`` go through: its
 parameters and Adam moments are views of its row of the packed buffers, so a packed seed's checkpoint
@@ -566,32 +566,12 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
     try:
         while lanes:
             assert model is not None
+            ctxs = [lane.collector.ctx for lane in lanes]
             if len(lanes) == 1:  # nothing left to pack it with: its own path is faster than a pack of one
                 alone = lanes[0]
-                go_on_alone(alone.agent, alone.collector, alone.sampling, alone.shuffling)
-                alone.collector.envs.close()
-                lanes = []
-                on_done(alone.position)
-                lanes = [made for made in (lane(*given) for given in (refill(1) if refill else [])) if made]
-                model = PackedActorCritic([j.agent for j in lanes]) if lanes else None
-                continue
-            ctxs = [lane.collector.ctx for lane in lanes]
-            remaining = [1.0 - ctx.budget_used for ctx in ctxs]
-            lr = [hp.learning_rate * (r if hp.anneal_lr else 1.0) for r in remaining]
-            clip = [hp.clip_range * (r if hp.anneal_clip_range else 1.0) for r in remaining]
-            for current, rate in zip(lanes, lr, strict=True):
-                current.agent.set_learning_rate(rate)  # what the seed's checkpoints record
-            rollout = collect_packed(model, [lane.collector for lane in lanes], [lane.sampling for lane in lanes],
-                                     hp.n_steps, hp.gamma, hp.gae_lambda)
-            _run_pending_evaluations(model, lanes, ctxs)
-            updating = torch.tensor([not ctx.stop_requested for ctx in ctxs])
-            if bool(updating.any()):
-                rates = torch.tensor(lr, dtype=torch.float64)  # as alone, not rounded to float32 first
-                stats = update_packed(model, hp, rollout, torch.tensor(clip).unsqueeze(1), rates,
-                                      updating, [lane.shuffling for lane in lanes])
-                for ctx, rate, clip_s, values in zip(ctxs, lr, clip, stats, strict=True):
-                    if values is not None:
-                        ctx.log_train(learning_rate=rate, clip_range=clip_s, **values)
+                go_on_alone(alone.agent, alone.collector, alone.sampling, alone.shuffling)  # to its end
+            else:
+                _packed_round(model, lanes, ctxs)
             stay = [k for k, ctx in enumerate(ctxs) if not ctx.done]
             if len(stay) == len(lanes):
                 continue
@@ -614,6 +594,27 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
     finally:
         for current in lanes:
             current.collector.envs.close()
+
+
+def _packed_round(model: PackedActorCritic, lanes: list[_Lane], ctxs: list[TrainingContext]) -> None:
+    """One rollout of every seed in the pack, its due evaluations, and the update of each seed not stopped."""
+    hp = lanes[0].agent.hp
+    remaining = [1.0 - ctx.budget_used for ctx in ctxs]
+    lr = [hp.learning_rate * (r if hp.anneal_lr else 1.0) for r in remaining]
+    clip = [hp.clip_range * (r if hp.anneal_clip_range else 1.0) for r in remaining]
+    for current, rate in zip(lanes, lr, strict=True):
+        current.agent.set_learning_rate(rate)  # what the seed's checkpoints record
+    rollout = collect_packed(model, [lane.collector for lane in lanes], [lane.sampling for lane in lanes],
+                             hp.n_steps, hp.gamma, hp.gae_lambda)
+    _run_pending_evaluations(model, lanes, ctxs)
+    updating = torch.tensor([not ctx.stop_requested for ctx in ctxs])
+    if bool(updating.any()):
+        rates = torch.tensor(lr, dtype=torch.float64)  # as alone, not rounded to float32 first
+        stats = update_packed(model, hp, rollout, torch.tensor(clip).unsqueeze(1), rates,
+                              updating, [lane.shuffling for lane in lanes])
+        for ctx, rate, clip_s, values in zip(ctxs, lr, clip, stats, strict=True):
+            if values is not None:
+                ctx.log_train(learning_rate=rate, clip_range=clip_s, **values)
 
 
 def go_on_alone(agent: PPO, collector: VectorCollector, sampling: torch.Generator,

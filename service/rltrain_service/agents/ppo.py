@@ -89,7 +89,7 @@ class PPO(ActorCriticAgent):
         envs = make_vec_env(ctx.config.env, ctx.config.env_kwargs, self.hp.n_envs)
         try:
             self.train_from(ctx, VectorCollector(envs, self.model, ctx, ctx.env_seed(self.seed)),
-                       torch.Generator().manual_seed(self.seed))
+                            torch.Generator().manual_seed(self.seed))
         finally:
             envs.close()
 
