@@ -11,6 +11,7 @@ from rltrain_service import __version__
 from rltrain_service.api.deps import get_principal, reject_unknown_query_parameters
 from rltrain_service.api.errors import RETRY_AFTER_SECONDS, BodySizeLimit, ServerTiming, install_error_handlers
 from rltrain_service.api.event_feed import EventFeed
+from rltrain_service.api.job_reads import JobReads
 from rltrain_service.api.key_watch import KeyWatch
 from rltrain_service.api.openapi import COMMON, install_offline_docs, install_openapi, operation_id
 from rltrain_service.api.policy_cache import PolicyCache
@@ -89,5 +90,6 @@ def create_app(settings: Settings | None = None, on_job_queued: Callable[[], Non
     install_offline_docs(app)
     install_dashboard(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(JobReads, prefix=API_PREFIX)  # inside ServerTiming: its answers are timed too
     app.add_middleware(ServerTiming)
     return app
