@@ -1,5 +1,6 @@
 """API latency idle and under load: ``python -m bench.load [--clients 20] [--jobs 200] [--sockets 50] [--pace S]
-[--training 2] [--http httpx|aiohttp] [--api-processes N] [--postgres URL] [--followers-in-loop]``.
+[--training 2] [--http httpx|aiohttp] [--api-processes N] [--postgres URL] [--followers-in-loop]
+[--repeats N]``.
 
 One ``rltrain serve`` with 2 workers on a fresh SQLite file (``--postgres URL``: on a fresh schema of that
 PostgreSQL database instead). Idle: one client, nothing training, GET
@@ -41,6 +42,8 @@ from bench.service import AUTH, running_service
 LONG_JOB = {"agent": "ppo", "env": "CartPole-v1", "total_timesteps": 5_000_000, "seed": 0,
             "eval": {"every_timesteps": 20_000, "episodes": 5}}
 SMALL_JOB = {"agent": "q_learning", "env": "GridWorld-v0", "total_episodes": 20, "seed": 0}
+#: Issue 10's targets for the loaded phase.
+GET_P99_TARGET_MS, POST_P99_TARGET_MS = 50.0, 150.0
 
 
 def percentiles(samples: list[float]) -> dict[str, float]:
@@ -224,7 +227,28 @@ def main() -> None:
                         help="processes serve answers requests in (RLTRAIN_API_PROCESSES)")
     parser.add_argument("--postgres", default="",
                         help="a PostgreSQL database URL to make a fresh schema in and serve from (default: SQLite)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs, each on a fresh service; with more than one, how many met issue 10's targets")
     args = parser.parse_args()
+    loaded: list[tuple[float, float]] = []  # each run's loaded GET p99 and POST p99
+    for repeat in range(args.repeats):
+        if args.repeats > 1:
+            print(f"run {repeat + 1} of {args.repeats}")
+        results = one_run(args)
+        print_results(args, results)
+        loaded.append((percentiles(results["loaded"]["GET /jobs/{id}"])["p99"],
+                       percentiles(results["loaded"]["POST /jobs"])["p99"]))
+    if args.repeats > 1:
+        gets, posts = [g for g, _ in loaded], [p for _, p in loaded]
+        print(f"loaded GET p99 per run {[round(g, 1) for g in gets]} ms: <= {GET_P99_TARGET_MS:g} in "
+              f"{sum(g <= GET_P99_TARGET_MS for g in gets)} of {args.repeats}; POST p99 {[round(p, 1) for p in posts]} "
+              f"ms: <= {POST_P99_TARGET_MS:g} in {sum(p <= POST_P99_TARGET_MS for p in posts)}; both in "
+              f"{sum(g <= GET_P99_TARGET_MS and p <= POST_P99_TARGET_MS for g, p in loaded)} of {args.repeats} "
+              f"(issue 10's targets)")
+
+
+def one_run(args: argparse.Namespace) -> dict[str, dict[str, list[float]]]:
+    """One fresh service (SQLite, or a fresh schema of ``--postgres``), measured idle and loaded."""
     database_url, drop = postgres_schema_url(args.postgres) if args.postgres else (None, None)
     env = {"RLTRAIN_MAX_ACTIVE_JOBS_PER_USER": "10000", "RLTRAIN_MAX_SUBMISSIONS_PER_MINUTE": "100000",
            "RLTRAIN_API_PROCESSES": str(args.api_processes)}
@@ -232,10 +256,13 @@ def main() -> None:
         # A worker with no long job trains small ones.
         with running_service(workers=2, extra_env=env, database_url=database_url) as service:
             pids = {"api": service.api_pids, "workers": service.worker_pids}
-            results = asyncio.run(measure(service.url, args, pids))
+            return asyncio.run(measure(service.url, args, pids))
     finally:
         if drop is not None:
             drop()
+
+
+def print_results(args: argparse.Namespace, results: dict[str, dict[str, list[float]]]) -> None:
     load = "as fast as answered (closed loop)"
     if args.pace:
         offered = args.clients * 4 / args.pace
@@ -252,7 +279,6 @@ def main() -> None:
             server = percentiles(SERVER_SIDE.get(id(samples), [0.0]))
             print(f"| {phase} | {kind} | {p['n']} | {p['p50']:.1f} | {p['p95']:.1f} | {p['p99']:.1f} "
                   f"| {p['mean']:.1f} | {server['p50']:.1f} | {server['p99']:.1f} |")
-
 
 if __name__ == "__main__":
     main()
