@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from datetime import datetime, timedelta
 from typing import Any, TypeVar
 
 from rltrain_service.db.engine import Database
+from rltrain_service.db.models import Job
 from rltrain_service.jobs.resolve import resolve_job
 from rltrain_service.jobs.status import JobStatus
 from rltrain_service.jobs.store import create_job, get_job
@@ -25,6 +27,38 @@ def gridworld_spec(**overrides: Any) -> dict[str, Any]:
 def add_job(db: Database, owner: str = "local", **overrides: Any):
     spec = JobCreate.model_validate(gridworld_spec(**overrides))
     return create_job(db, spec, resolve_job(spec, Settings()), owner=owner)[0]
+
+
+def set_columns(db: Database, job_id: str, **values: Any) -> None:
+    """Write job columns directly, to put a job in a state the API shows."""
+    with db.write() as session:
+        job = session.query(Job).filter_by(id=job_id).one()
+        for name, value in values.items():
+            setattr(job, name, value)
+
+
+def job_states(now: datetime) -> dict[str, dict[str, Any]]:
+    """Column values for each state a job's public view tells apart (``set_columns``), by name."""
+    return {
+        "queued": {},
+        "running, heartbeating": {"status": "running", "started_at": now - timedelta(seconds=5), "attempts": 1,
+                                  "heartbeat_at": now + timedelta(hours=1), "progress_timesteps": 1200,
+                                  "progress_episodes": 7, "progress_updated_at": now, "steps_per_second": 120.5},
+        "running, its worker gone": {"status": "running", "started_at": now - timedelta(seconds=90),
+                                     "heartbeat_at": now - timedelta(seconds=60), "cancel_requested": True},
+        "succeeded": {"status": "succeeded", "started_at": now - timedelta(seconds=9), "finished_at": now,
+                      "last_eval_return": 0.9, "best_eval_return": 0.97, "solved": True,
+                      "mean_return_last_100": 0.5, "running_seconds": 8.75,
+                      "runtime": {"versions": {"rltrain": "9.9.9", "torch": "x"}, "device": "cpu",
+                                  "packed_with": ["job_a"], "executor": "ray",
+                                  "node": {"node_id": "n1", "host": "h", "pid": 7}}},
+        "failed": {"status": "failed", "error_code": "training_error", "error_message": "it broke \u2014 \u00e9",
+                   "finished_at": now},
+        "paused, resumed once": {"status": "paused", "pause_requested": True,
+                                 "last_resume": {"attempt": 2, "checkpoint_id": "ckpt_3", "timestep": 40,
+                                                 "corrupt_skipped": 1, "started_over": False},
+                                 "queued_reason": "waiting for a node with 1 GPU"},
+    }
 
 
 def wait_until_succeeded(db: Database, job_id: str, timeout: float, what: str) -> None:

@@ -4,8 +4,6 @@ PostgreSQL; every refusal left to the route; and out of the way where telemetry 
 
 from __future__ import annotations
 
-from datetime import timedelta
-
 import pytest
 from fastapi.testclient import TestClient
 
@@ -14,50 +12,22 @@ from rltrain_service.api.app import create_app
 from rltrain_service.auth import create_key, revoke_key
 from rltrain_service.db.engine import Database
 from rltrain_service.db.migrate import upgrade_to_head
-from rltrain_service.db.models import Job, utcnow
+from rltrain_service.db.models import utcnow
 from rltrain_service.settings import Settings
-from tests.factories import add_job
+from tests.factories import add_job, job_states, set_columns
 
 API = "/api/v1"
 OPERATOR_KEY = "rlt_test-operator-key-of-at-least-32-characters"
 VARYING = {"server-timing", "date"}  # the service's own time, the clock
 
 
-def _set(db: Database, job_id: str, **values) -> None:
-    with db.write() as session:
-        job = session.query(Job).filter_by(id=job_id).one()
-        for name, value in values.items():
-            setattr(job, name, value)
-
-
 def _jobs(db: Database, owner: str) -> dict[str, str]:
     """One job of ``owner``'s in each state the view tells apart; its id by state."""
-    now = utcnow()
-    states = {
-        "queued": {},
-        "running": {"status": "running", "started_at": now - timedelta(seconds=5), "attempts": 1,
-                    "heartbeat_at": now + timedelta(hours=1), "progress_timesteps": 1200, "progress_episodes": 7,
-                    "progress_updated_at": now, "steps_per_second": 120.5},
-        "running, its worker gone": {"status": "running", "started_at": now - timedelta(seconds=90),
-                                     "heartbeat_at": now - timedelta(seconds=60), "cancel_requested": True},
-        "succeeded": {"status": "succeeded", "started_at": now - timedelta(seconds=9), "finished_at": now,
-                      "last_eval_return": 0.9, "best_eval_return": 0.97, "solved": True,
-                      "mean_return_last_100": 0.5, "running_seconds": 8.75,
-                      "runtime": {"versions": {"rltrain": "9.9.9", "torch": "x"}, "device": "cpu",
-                                  "packed_with": ["job_a"], "executor": "ray",
-                                  "node": {"node_id": "n1", "host": "h", "pid": 7}}},
-        "failed": {"status": "failed", "error_code": "training_error", "error_message": "it broke \u2014 \u00e9",
-                   "finished_at": now},
-        "paused, resumed once": {"status": "paused", "pause_requested": True,
-                                 "last_resume": {"attempt": 2, "checkpoint_id": "ckpt_3", "timestep": 40,
-                                                 "corrupt_skipped": 1, "started_over": False},
-                                 "queued_reason": "waiting for a node with 1 GPU"},
-    }
     ids = {}
-    for seed, (name, values) in enumerate(states.items()):
+    for seed, (name, values) in enumerate(job_states(utcnow()).items()):
         job = add_job(db, owner=owner, seed=seed)
         if values:
-            _set(db, job.id, **values)
+            set_columns(db, job.id, **values)
         ids[name] = job.id
     return ids
 

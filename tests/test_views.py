@@ -13,16 +13,9 @@ from rltrain_service.db.models import Job, utcnow
 from rltrain_service.errors import NotFound
 from rltrain_service.jobs import store
 from rltrain_service.jobs.views import JOB_PUBLIC_COLUMNS, job_public
-from tests.factories import add_job
+from tests.factories import add_job, job_states, set_columns
 
 STALE_AFTER = 30.0
-
-
-def _set(db: Database, job_id: str, **values) -> None:
-    with db.write() as session:
-        job = session.query(Job).filter_by(id=job_id).one()
-        for name, value in values.items():
-            setattr(job, name, value)
 
 
 def _both(db: Database, job_id: str, owner: str | None = "local") -> tuple[dict, dict]:
@@ -32,35 +25,18 @@ def _both(db: Database, job_id: str, owner: str | None = "local") -> tuple[dict,
 
 def test_the_core_row_gives_the_same_view_as_the_orm_object_in_every_state(db: Database):
     now = utcnow()
-    states = {
-        "queued": {},
-        "running, heartbeating": {"status": "running", "started_at": now - timedelta(seconds=5), "attempts": 1,
-                                  "heartbeat_at": now, "progress_timesteps": 0, "progress_episodes": 7,
-                                  "progress_updated_at": now, "steps_per_second": 120.5},
-        "running, its worker gone": {"status": "running", "started_at": now - timedelta(seconds=90),
-                                     "heartbeat_at": now - timedelta(seconds=60), "cancel_requested": True},
-        "succeeded": {"status": "succeeded", "started_at": now - timedelta(seconds=9), "finished_at": now,
-                      "last_eval_return": 0.9, "best_eval_return": 0.97, "solved": True,
-                      "mean_return_last_100": 0.5, "running_seconds": 8.75,
-                      "runtime": {"versions": {"rltrain": "9.9.9", "torch": "x"}, "device": "cpu",
-                                  "packed_with": ["job_a"], "executor": "local", "node": "n1"}},
-        "failed": {"status": "failed", "error_code": "training_error", "error_message": "it broke",
-                   "finished_at": now},
-        "paused, resumed once": {"status": "paused", "pause_requested": True,
-                                 "last_resume": {"checkpoint_id": 3, "timestep": 40, "started_over": False},
-                                 "queued_reason": "waiting for a node with 1 GPU"},
-    }
+    states = job_states(now)
     for name, values in states.items():
         job = add_job(db, seed=len(name))
         if values:
-            _set(db, job.id, **values)
+            set_columns(db, job.id, **values)
         plain, row = _both(db, job.id)
         assert row == plain, name
     plain, row = _both(db, job.id, owner=None)
     assert row == plain
     # the stale worker is seen through the row too
     stale = add_job(db, seed=99)
-    _set(db, stale.id, status="running", heartbeat_at=now - timedelta(seconds=60))
+    set_columns(db, stale.id, status="running", heartbeat_at=now - timedelta(seconds=60))
     assert _both(db, stale.id)[1]["stale_since"] is not None
 
 

@@ -85,9 +85,9 @@ class JobReads:
 
     async def _answer(self, scope: Scope, job_id: str) -> bytes | None:
         """The response body, or None where the route should answer (it refuses, or something failed)."""
-        state = scope["app"].state
         if telemetry_configured():
             return None
+        state = scope["app"].state
         # The first Authorization header, as FastAPI's HTTPBearer reads it (Starlette's ``headers.get``).
         header = next((value for name, value in scope["headers"] if name == b"authorization"), None)
         presented = bearer_token(header.decode("latin-1")) if header is not None else None
