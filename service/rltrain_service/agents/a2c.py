@@ -46,6 +46,8 @@ class A2C(ActorCriticAgent):
             lr = hp.learning_rate * ((1.0 - ctx.budget_used) if hp.anneal_lr else 1.0)
             self.set_learning_rate(lr)
             rollout = collector.collect(hp.n_steps, hp.gamma, hp.gae_lambda)
+            if ctx.stopping:
+                break
             valid = rollout.valid
             count = valid.sum().clamp(min=1.0)
             dist = model.distribution(rollout.observations)

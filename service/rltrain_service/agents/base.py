@@ -291,6 +291,14 @@ class TrainingContext:
     def done(self) -> bool:
         return self.stop_requested or self.solved or self.budget_used >= 1.0
 
+    @property
+    def stopping(self) -> bool:
+        """No more updates: a stop was asked for, or an evaluation reached ``stop_on_eval_return``. An
+        agent checks it between collecting and learning, so a solved run ends with the policy that solved
+        it (what its ``final`` checkpoint holds and its last evaluation scored); a spent budget still
+        learns from the steps it collected."""
+        return self.stop_requested or self.solved
+
     def step(self, n: int = 1) -> None:
         """Record ``n`` environment steps; evaluate, checkpoint and poll for a stop when due."""
         self.timesteps += n

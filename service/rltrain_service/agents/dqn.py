@@ -180,7 +180,7 @@ class DQN(Agent):
             length += 1
             ctx.step()
             t = ctx.timesteps
-            if t > hp.learning_starts and t % hp.train_freq == 0:
+            if t > hp.learning_starts and t % hp.train_freq == 0 and not ctx.stopping:
                 for _ in range(hp.gradient_steps):
                     loss, q_mean = self._train_step(buffer)
                     losses.append(loss)

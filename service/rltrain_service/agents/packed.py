@@ -607,7 +607,7 @@ def _packed_round(model: PackedActorCritic, lanes: list[_Lane], ctxs: list[Train
     rollout = collect_packed(model, [lane.collector for lane in lanes], [lane.sampling for lane in lanes],
                              hp.n_steps, hp.gamma, hp.gae_lambda)
     _run_pending_evaluations(model, lanes, ctxs)
-    updating = torch.tensor([not ctx.stop_requested for ctx in ctxs])
+    updating = torch.tensor([not ctx.stopping for ctx in ctxs])
     if bool(updating.any()):
         rates = torch.tensor(lr, dtype=torch.float64)  # as alone, not rounded to float32 first
         stats = update_packed(model, hp, rollout, torch.tensor(clip).unsqueeze(1), rates,

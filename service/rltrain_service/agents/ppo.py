@@ -103,7 +103,7 @@ class PPO(ActorCriticAgent):
             self.set_learning_rate(lr)
             clip = hp.clip_range * (remaining if hp.anneal_clip_range else 1.0)
             rollout = collector.collect(hp.n_steps, hp.gamma, hp.gae_lambda)
-            if ctx.stop_requested:
+            if ctx.stopping:
                 break
             stats = self._update(rollout, clip, generator)
             ctx.log_train(learning_rate=lr, clip_range=clip, **stats)

@@ -96,7 +96,7 @@ class Reinforce(ActorCriticAgent):
         while not ctx.done:
             batch = self._play_episodes(envs, ctx, seed)
             seed = None  # later episodes continue the envs' random streams
-            if batch is None or ctx.stop_requested:
+            if batch is None or ctx.stopping:
                 break
             observations, actions, rewards, mask = batch
             returns = np.zeros_like(rewards)

@@ -119,12 +119,14 @@ class TrainingRun:
 
     def finish(self) -> TrainingResult:
         """After learning: a stopped run saves a resumable checkpoint when its hooks ask for one; a run
-        that was not stopped is evaluated once more and saves its ``final`` checkpoint."""
+        that was not stopped is evaluated once more and saves its ``final`` checkpoint. A solved run is
+        not evaluated again: it stopped learning at the evaluation that solved it (``ctx.stopping``), and
+        an evaluation of the same policy gives the same numbers (its envs restart from the same seed)."""
         ctx = self.ctx
         if ctx.stop_requested and self.hooks.checkpoint_before_stop():
             self._save("periodic", None)
         if not ctx.stop_requested:
-            if self.config.eval.every_timesteps:
+            if self.config.eval.every_timesteps and not ctx.solved:
                 ctx.evaluate()
             self._save("final", ctx.last_eval_return)
         self.hooks.progress(ctx.timesteps, ctx.episodes)
