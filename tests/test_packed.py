@@ -17,6 +17,7 @@ from rltrain_service.agents.onpolicy import Rollout, VectorCollector
 from rltrain_service.agents.packed import (
     Evaluation,
     PackedActorCritic,
+    _gathered,
     collect_packed,
     evaluate_packed,
     merged_cartpole,
@@ -507,3 +508,16 @@ def test_packed_jobs_survive_kill_9_and_resume_from_their_checkpoints(tmp_path):
                 assert sorted(finished.manifest["packed_with"]) == sorted(set(group.job_ids) - {job_id})
     finally:
         restarted.stop()
+
+
+@pytest.mark.parametrize("shape, dim", [((3, 40, 4), 0), ((3, 40), 0), ((3, 40, 2), 0), ((4, 3, 40), 1)])
+def test_a_minibatch_gather_is_advanced_indexing_by_seed_and_sample(shape, dim):
+    """``_gathered`` (one index_select) takes the elements ``x[seeds, mb]`` takes, the readable reference."""
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(shape, generator=generator)
+    S, samples = shape[dim], shape[dim + 1]
+    seeds = torch.arange(S).unsqueeze(1)
+    mb = torch.stack([torch.randperm(samples, generator=generator)[:16] for _ in range(S)])
+    rows = (seeds * samples + mb).reshape(-1)
+    expected = x[seeds, mb] if dim == 0 else x[:, seeds, mb]
+    assert torch.equal(_gathered(x, rows, dim), expected)

@@ -290,6 +290,7 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: tor
     """``PPO._update`` for every seed in ``updating`` (a bool per seed): the same epochs, minibatches and
     early stop, per seed; returns each updated seed's statistics (None for the others)."""
     S, B = len(model), hp.batch_size
+    samples = rollout.valid.shape[1]
     seeds = torch.arange(S).unsqueeze(1)
     indexes = [torch.nonzero(rollout.valid[s]).squeeze(1) for s in range(S)]
     per_sample = torch.stack([rollout.log_probs, rollout.advantages, rollout.returns, rollout.values])
@@ -321,11 +322,12 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: tor
             active = mask.any(1)
             if not bool(active.any()):
                 continue
-            old_log_probs, advantages, returns, old_values = per_sample[:, seeds, mb].unbind(0)
-            obs = rollout.observations[seeds, mb]
-            actions = rollout.actions[seeds, mb]
+            rows = (seeds * samples + mb).reshape(-1)  # each seed's minibatch, as rows of (S * samples)
+            old_log_probs, advantages, returns, old_values = _gathered(per_sample, rows, 1).unbind(0)
+            obs = _gathered(rollout.observations, rows)
+            actions = _gathered(rollout.actions, rows)
             terms, grads = _minibatch_gradients(model, hp, obs, actions, old_log_probs, advantages, returns,
-                                                old_values, clip, None if one_hot is None else one_hot[seeds, mb],
+                                                old_values, clip, None if one_hot is None else _gathered(one_hot, rows),
                                                 mask)
             model.adam_step(grads, lr, active, hp.max_grad_norm, (0.9, 0.999), 1e-5)
             epoch = _terms_buffers(terms, width) if epoch is None else epoch
@@ -343,6 +345,16 @@ def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: tor
         for s in torch.nonzero(updating).squeeze(1).tolist():
             stats[s] = update_stats([_select(joined, whose[s], s)] if bool(whose[s].any()) else [], float(clip[s]))
     return stats
+
+
+def _gathered(x: torch.Tensor, rows: torch.Tensor, dim: int = 0) -> torch.Tensor:
+    """``x[seeds, mb]`` (with the seed dimension at ``dim``, samples after it): each seed's samples ``mb``,
+    from ``rows = seeds * samples + mb`` flattened. One ``index_select`` of the seed and sample
+    dimensions taken as one, where advanced indexing by two index tensors costs about twice as much
+    (docs/benchmarks.md, twenty-sixth session); the same elements, so the same numbers."""
+    shape = x.shape
+    flat = x.reshape(*shape[:dim], shape[dim] * shape[dim + 1], *shape[dim + 2:])
+    return flat.index_select(dim, rows).reshape(*shape[:dim], shape[dim], -1, *shape[dim + 2:])
 
 
 def _term_tensors(terms: MinibatchTerms) -> list[torch.Tensor]:
@@ -463,14 +475,15 @@ def evaluate_packed(model: PackedActorCritic, rows: list[int], evaluations: list
     returns = np.zeros((len(rows), n))
     lengths = np.zeros((len(rows), n), dtype=np.int64)
     running = np.ones((len(rows), n), dtype=bool)
+    x = torch.from_numpy(np.stack([encode_observations(space, o) for o in obs]))
     try:
         while running.any():
-            x = torch.from_numpy(np.stack([encode_observations(space, o) for o in obs]))
             out, _ = backprop.forward_packed(layers, x, model.activation)
             if merged is not None:
                 actions = out.argmax(dim=2).reshape(-1).numpy()
                 all_obs, rewards, terminated, truncated, _ = merged.step(actions)
-                obs = list(all_obs.reshape(len(rows), n, -1))
+                # Every seed's observations at once: (seeds * n, d) is (seeds, n, d), row for row.
+                x = torch.from_numpy(encode_observations(space, all_obs).reshape(len(rows), n, -1))
                 ended = (np.asarray(terminated) | np.asarray(truncated)).reshape(len(rows), n)
                 returns += np.asarray(rewards, dtype=np.float64).reshape(len(rows), n) * running
                 lengths += running
@@ -486,6 +499,7 @@ def evaluate_packed(model: PackedActorCritic, rows: list[int], evaluations: list
                 returns[k] += np.asarray(rewards, dtype=np.float64) * running[k]
                 lengths[k] += running[k]
                 running[k] &= ~(np.asarray(terminated) | np.asarray(truncated))
+            x = torch.from_numpy(np.stack([encode_observations(space, o) for o in obs]))
     finally:
         if merged is not None:
             merged.close()
