@@ -42,7 +42,7 @@ try:
 except ImportError:  # a FastAPI without telemetry, or one whose check has moved
     _provider_unconfigured = None  # type: ignore[assignment]
 
-#: Turn the fast path off (tests of the plain route; an operator ruling it out).
+#: Turn the fast path off: the tests of the plain route set it (a module flag, not a setting).
 PLAIN = False
 
 _JOB_PUBLIC = TypeAdapter(JobPublic)
