@@ -6,7 +6,7 @@ workers: once as 8 separate jobs (``pack`` 1), once packed (``pack`` 4: two pack
 worker). The clock runs from the submit until every seed's job has ended; the runs alternate, so both
 sides see the same machine.
 
-    python -m bench.packed [--repeats 3] [--seeds 8] [--pack 4] [--workers 2]
+    python -m bench.packed [--repeats 3] [--seeds 8] [--pack 4] [--workers 2] [--timeline]
     python -m bench.packed --in-process   # training alone, no service, no evaluation: S solo runs vs S packed
 """
 
@@ -23,15 +23,28 @@ EVAL_EVERY = 2500
 EVAL_EPISODES = 20
 
 
-def group_wall(client, seeds: int, pack: int) -> tuple[float, dict[str, int], list[float | None]]:
-    """Seconds from submit until every job of the group ended; the status counts; each seed's best eval."""
-    started = time.perf_counter()
+def group_wall(client, seeds: int, pack: int, timeline: bool = False,
+               ) -> tuple[float, dict[str, int], list[float | None]]:
+    """Seconds from submit until every job of the group ended; the status counts; each seed's best eval.
+    With ``timeline``, prints each seed's job: when it started and ended (seconds from the submit, by the
+    API's clock) and its env steps, by start then end: a pack's seeds start together."""
+    submitted, started = time.time(), time.perf_counter()
     group = client.submit_group(
         agent="ppo", env="CartPole-v1", total_timesteps=100_000, stop_on_eval_return=475.0,
         eval={"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, n_seeds=seeds, pack=pack)
     done = client.wait_group(group.id, timeout=1800, poll_interval=0.1)
     wall = time.perf_counter() - started
     best = [seed.best_eval_return for seed in done.final.seeds] if done.final else []
+    if timeline and done.final:
+        rows = []
+        for seed in done.final.seeds:
+            job = client.get(seed.job_id)
+            start = job.started_at.timestamp() - submitted if job.started_at else float("nan")
+            end = job.finished_at.timestamp() - submitted if job.finished_at else float("nan")
+            rows.append((start, end, seed.seed, seed.timesteps))
+        for start, end, seed_number, steps in sorted(rows):
+            print(f"  seed {seed_number}: started +{start:.2f} s, ended +{end:.2f} s, {steps:,} steps "
+                  f"({steps / max(end - start, 1e-9):,.0f} a second)")
     return wall, done.status, best
 
 
@@ -63,6 +76,8 @@ def main() -> None:
     parser.add_argument("--pack", type=int, default=4)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--in-process", action="store_true", help="Only the in-process training comparison.")
+    parser.add_argument("--timeline", action="store_true",
+                        help="print each seed's job start, end and steps after every run")
     args = parser.parse_args()
     if args.in_process:
         print(f"machine: {machine()}")
@@ -74,7 +89,7 @@ def main() -> None:
     with running_service(workers=args.workers) as service, Client(service.url, api_key=KEY) as client:
         for repeat in range(args.repeats):
             for pack in (1, args.pack) if repeat % 2 == 0 else (args.pack, 1):
-                wall, status, best = group_wall(client, args.seeds, pack)
+                wall, status, best = group_wall(client, args.seeds, pack, args.timeline)
                 walls[pack].append(wall)
                 solved = sum(1 for b in best if b is not None and b >= 475.0)
                 print(f"repeat {repeat}: pack {pack}: {wall:.2f} s, {status}, {solved}/{args.seeds} seeds solved")
