@@ -201,6 +201,205 @@ def test_a_transaction_that_must_not_wait_never_waits(tmp_path):
         db.dispose()
 
 
+def _signalled_sqlite_db(tmp_path, lock_timeout: float = 10.0) -> tuple[str, Database, list[Mapping[str, int]]]:
+    url = f"sqlite:///{tmp_path / 'rltrain.db'}"
+    upgrade_to_head(url)
+    signals: list[Mapping[str, int]] = []
+    return url, Database(url, lock_timeout=lock_timeout, on_commit=signals.append), signals
+
+
+async def _until_waiting(tasks: list[asyncio.Task], rounds: int = 20) -> None:
+    """Let ``tasks`` start (each finds the lock taken and waits)."""
+    for _ in range(rounds):
+        await asyncio.sleep(0.005)
+    assert not any(task.done() for task in tasks), "a write did not wait for the lock"
+
+
+def test_a_sqlite_write_that_came_later_does_not_overtake_one_that_waits(tmp_path):
+    """A write waits for the lock; the lock is given back and, before the waiting write's next try, a new
+    write arrives with the lock free: it queues behind the waiting one instead of taking the lock first (under
+    load a waiting POST was overtaken again and again and waited 180 ms: docs/benchmarks.md)."""
+    url, db, signals = _signalled_sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+
+    async def scenario() -> tuple[str, str]:
+        waiting = asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+        await _until_waiting([waiting])
+        holder.rollback()
+        later, _ = await write_in_loop(db, store.create_job, db, request, resolved, owner="erin")
+        first, _ = await waiting
+        return first.id, later.id
+
+    try:
+        first_id, later_id = asyncio.run(scenario())
+        with db.read() as session:
+            assert session.scalars(select(Job.id).order_by(Job.pk)).all() == [first_id, later_id]
+        assert [list(signal) for signal in signals] == [[first_id, later_id]]  # one shared commit
+    finally:
+        holder.close()
+        db.dispose()
+
+
+def test_sqlite_writes_that_waited_together_share_one_transaction_in_their_order(tmp_path):
+    """Eight writes wait for the lock at once: when it frees, they commit in one transaction (one commit
+    signal), stored in the order they came, each with its result."""
+    url, db, signals = _signalled_sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+
+    async def scenario() -> list[str]:
+        tasks = []
+        for n in range(8):
+            tasks.append(asyncio.create_task(
+                write_in_loop(db, store.create_job, db, request, resolved, owner=f"user{n}")))
+            await asyncio.sleep(0.002)
+        await _until_waiting(tasks)
+        holder.rollback()
+        return [job.id for job, created in await asyncio.gather(*tasks) if created]
+
+    try:
+        (ids, _, gap) = asyncio.run(with_ticker(scenario()))
+        assert len(ids) == 8 and gap < 0.2
+        with db.read() as session:
+            stored = session.execute(select(Job.id, Job.owner).order_by(Job.pk)).all()
+        assert [tuple(row) for row in stored] == [(job_id, f"user{n}") for n, job_id in enumerate(ids)]
+        assert [sorted(signal) for signal in signals] == [sorted(ids)]
+        for job_id in ids:
+            assert _stored(db, job_id)[1][0][:2] == (1, "status")
+    finally:
+        holder.close()
+        db.dispose()
+
+
+def test_a_refused_write_in_a_shared_transaction_leaves_the_others(tmp_path):
+    """Five submissions of one user wait together under an active-job limit of 3: the first three land,
+    the last two get the 429 they would get alone, and a write that raises leaves none of its rows and
+    no commit signal for itself."""
+    from rltrain_service.errors import RateLimited
+
+    url, db, signals = _signalled_sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+
+    def create_then_fail() -> None:
+        store.create_job(db, request, resolved, owner="frank")
+        raise ValueError("refused after writing")
+
+    async def scenario() -> list:
+        tasks = [asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin",
+                                                   max_active=3)) for _ in range(5)]
+        tasks.insert(2, asyncio.create_task(write_in_loop(db, create_then_fail)))
+        await _until_waiting(tasks)
+        holder.rollback()
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    try:
+        outcomes = asyncio.run(scenario())
+        assert isinstance(outcomes[2], ValueError)
+        landed = [o[0].id for o in outcomes if isinstance(o, tuple)]
+        assert len(landed) == 3 and [type(o) for o in outcomes[4:]] == [RateLimited, RateLimited]
+        with db.read() as session:
+            assert session.execute(select(Job.id, Job.owner).order_by(Job.pk)).all() == \
+                [(job_id, "erin") for job_id in landed]
+        assert sorted(job_id for signal in signals for job_id in signal) == sorted(landed)
+    finally:
+        holder.close()
+        db.dispose()
+
+
+def test_two_waiting_writes_with_one_idempotency_key_create_one_job(tmp_path):
+    """Two retries of one submission (one Idempotency-Key) wait together: one job, and the second gets
+    it back (created False), as when they run one after the other; in a shared transaction the second's
+    lookup of the winner, on another connection, could not see it, so it runs again after the commit."""
+    url, db, _ = _signalled_sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+
+    async def scenario() -> list:
+        tasks = [asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin",
+                                                   idempotency_key="retry-1")) for _ in range(2)]
+        await _until_waiting(tasks)
+        holder.rollback()
+        return await asyncio.gather(*tasks)
+
+    try:
+        (first, first_created), (second, second_created) = asyncio.run(scenario())
+        assert first_created and not second_created and first.id == second.id
+        with db.read() as session:
+            assert session.scalars(select(Job.id)).all() == [first.id]
+    finally:
+        holder.close()
+        db.dispose()
+
+
+def test_waiting_writes_give_up_after_the_lock_timeout_and_a_gone_caller_writes_nothing(tmp_path):
+    """Three writes wait; one caller goes away (its task cancelled); the lock stays taken past the lock
+    timeout: the other two fail with the transient fault, nothing is written, and the next write, with
+    the lock free, lands at once."""
+    url, db, _ = _signalled_sqlite_db(tmp_path, lock_timeout=0.3)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+
+    async def scenario() -> list:
+        tasks = [asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+                 for _ in range(3)]
+        await _until_waiting(tasks)
+        tasks[1].cancel()
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    try:
+        outcomes = asyncio.run(scenario())
+        assert isinstance(outcomes[1], asyncio.CancelledError)
+        for failed in (outcomes[0], outcomes[2]):
+            assert isinstance(failed, OperationalError) and is_transient(failed)
+        holder.rollback()
+        with db.read() as session:
+            assert session.scalar(select(func.count()).select_from(Job)) == 0
+        job, _ = asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+        assert _stored(db, job.id)[0]["status"] == "queued"
+    finally:
+        holder.close()
+        db.dispose()
+
+
+def test_a_refused_commit_of_a_shared_transaction_fails_every_write_in_it(tmp_path):
+    """Three writes wait together and their one commit is refused (a full disk): each caller gets that
+    error, none of their rows is stored, and with the fault gone the next write lands."""
+    url, db, signals = _signalled_sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+    originals = [(engine.dialect, engine.dialect.do_commit) for engine in db.engines]
+
+    def refused(_dbapi_connection) -> None:
+        raise sqlite3.OperationalError("database or disk is full")
+
+    async def scenario() -> list:
+        tasks = [asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+                 for _ in range(3)]
+        await _until_waiting(tasks)
+        for dialect, _ in originals:
+            dialect.do_commit = refused  # type: ignore[method-assign]
+        holder.rollback()
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    try:
+        outcomes = asyncio.run(scenario())
+        for dialect, original in originals:
+            dialect.do_commit = original  # type: ignore[method-assign]
+        assert all(isinstance(o, OperationalError) and "disk is full" in str(o) for o in outcomes), outcomes
+        with db.read() as session:
+            assert session.scalar(select(func.count()).select_from(Job)) == 0
+        assert signals == []
+        job, _ = asyncio.run(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+        assert _stored(db, job.id)[0]["status"] == "queued"
+    finally:
+        for dialect, original in originals:
+            dialect.do_commit = original  # type: ignore[method-assign]
+        holder.close()
+        db.dispose()
+
+
 @pytest.mark.postgres
 def test_postgres_writes_in_the_loop_interleave_each_in_its_own_transaction(tmp_path, postgres_db):
     """On PostgreSQL the loop's writes run on asynchronous connections, in the loop's own thread, and
