@@ -272,6 +272,32 @@ def test_sqlite_writes_that_waited_together_share_one_transaction_in_their_order
         db.dispose()
 
 
+def test_more_waiting_writes_than_one_transaction_takes_go_in_the_next(tmp_path):
+    """MAX_SHARED + 4 writes wait: the first MAX_SHARED commit together, the other four in the next
+    transaction, all in their order."""
+    from rltrain_service.api.inline import MAX_SHARED
+
+    url, db, signals = _signalled_sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+
+    async def scenario() -> list[str]:
+        tasks = [asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))
+                 for _ in range(MAX_SHARED + 4)]
+        await _until_waiting(tasks)
+        holder.rollback()
+        return [job.id for job, _ in await asyncio.gather(*tasks)]
+
+    try:
+        ids = asyncio.run(scenario())
+        assert [sorted(signal) for signal in signals] == [sorted(ids[:MAX_SHARED]), sorted(ids[MAX_SHARED:])]
+        with db.read() as session:
+            assert session.scalars(select(Job.id).order_by(Job.pk)).all() == ids
+    finally:
+        holder.close()
+        db.dispose()
+
+
 def test_a_refused_write_in_a_shared_transaction_leaves_the_others(tmp_path):
     """Five submissions of one user wait together under an active-job limit of 3: the first three land,
     the last two get the 429 they would get alone, and a write that raises leaves none of its rows and

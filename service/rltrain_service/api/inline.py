@@ -67,9 +67,10 @@ async def read_in_loop(db: Database, read: Callable[P, T], *args: P.args, **kwar
 #: Seconds between the waiting writes' tries for the lock: from the first to the last, growing 1.5x.
 #: Short, because the locks they wait for are held for milliseconds (a commit).
 WRITE_RETRY_DELAYS = (0.0005, 0.002)
-#: The most waiting writes one shared transaction takes (the rest go in the next): bounds how long it
-#: holds SQLite's lock against the workers' commits.
-MAX_SHARED = 64
+#: The most waiting writes one shared transaction takes (the rest go in the next, after other requests
+#: have had the loop): it runs them all without giving the loop back, so this bounds that stall (about
+#: 1-4 ms a write under load) and how long it holds SQLite's lock against the workers' commits.
+MAX_SHARED = 16
 
 
 async def write_in_loop(db: Database, write: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
