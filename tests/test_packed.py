@@ -26,6 +26,7 @@ from rltrain_service.agents.packed import (
 )
 from rltrain_service.agents.registry import AGENTS
 from rltrain_service.agents.trainer import EVAL_SEED_OFFSET, TrainingRun, run_packed_training, run_training
+from rltrain_service.envs.cartpole import step_together
 from rltrain_service.envs.catalog import env_spaces, make_vec_env
 from rltrain_service.jobs.resolve import resolve_hyperparameters
 from rltrain_service.spec import CheckpointConfig, EvalConfig, JobSpec
@@ -84,7 +85,18 @@ def test_packed_network_passes_equal_solo_bit_for_bit():
 
 
 @pytest.mark.parametrize("env", ["CartPole-v1", "Pendulum-v1"])
-def test_first_rollout_is_the_solo_rollout_bit_for_bit(env):
+def test_first_rollout_is_the_solo_rollout_bit_for_bit(env, monkeypatch):
+    """Three seeds' first rollout, packed, against each collected alone; CartPole's lanes step their envs
+    together (``step_together``, counted here), Pendulum's each its own."""
+    from rltrain_service.agents import packed as packed_module
+
+    together = []
+
+    def counted(envs, actions):
+        together.append(len(envs))
+        return step_together(envs, actions)
+
+    monkeypatch.setattr(packed_module, "step_together", counted)
     specs = [spec(seed, env) for seed in (0, 1, 2)]
     hp = AGENTS["ppo"].Hyperparameters.model_validate(specs[0].hyperparameters)
     solo, packed_runs = solo_runs(specs), solo_runs(specs)
@@ -103,6 +115,8 @@ def test_first_rollout_is_the_solo_rollout_bit_for_bit(env):
             assert torch.equal(getattr(got, name)[s], getattr(alone, name)), name
         assert packed_runs[s].ctx.timesteps == solo[s].ctx.timesteps
         assert packed_runs[s].ctx.episodes == solo[s].ctx.episodes
+    assert together == ([3] * hp.n_steps if env == "CartPole-v1" else [])
+    assert sum(run.ctx.episodes for run in packed_runs) > 0  # episodes ended (and autoreset) within it
 
 
 @pytest.mark.parametrize("env,overrides", [

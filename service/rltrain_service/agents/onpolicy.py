@@ -289,8 +289,13 @@ class VectorCollector:
 
     def _step(self, actions: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One vector step; returns (rewards, terminated, truncated, valid) and records finished episodes."""
-        valid = ~self.after_end
         raw, rewards, terminated, truncated, _ = self.envs.step(self.model.env_actions(actions))
+        return self._stepped(raw, rewards, terminated, truncated)
+
+    def _stepped(self, raw: np.ndarray, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``_step`` once its envs have stepped (by themselves, or with others': agents/packed.py)."""
+        valid = ~self.after_end
         next_obs = encode_observations(self.model.observation_space, raw)
         rewards = np.asarray(rewards, dtype=np.float32) * valid
         ended = (terminated | truncated) & valid

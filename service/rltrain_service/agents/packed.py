@@ -60,7 +60,8 @@ from rltrain_service.agents.base import TrainingContext
 from rltrain_service.agents.common import encode_observations
 from rltrain_service.agents.onpolicy import Rollout, VectorCollector, bootstrap_truncated, compute_gae
 from rltrain_service.agents.ppo import PPO, MinibatchTerms, approx_kl, loss_gradients, update_stats
-from rltrain_service.envs.cartpole import FastCartPoleVectorEnv
+from rltrain_service.envs.cartpole import SETTINGS as CARTPOLE_SETTINGS
+from rltrain_service.envs.cartpole import FastCartPoleVectorEnv, step_together
 from rltrain_service.envs.catalog import make_vec_env
 
 #: The agents whose seeds can be packed.
@@ -260,7 +261,7 @@ def collect_packed(model: PackedActorCritic, lanes: list[VectorCollector], gener
         action, log_probs[t], value = model.sample(torch.from_numpy(observations[t]), generators)
         values[t] = value.numpy()
         actions[t] = action
-        steps = [lane._step(action[s]) for s, lane in enumerate(lanes)]
+        steps = _step_lanes(lanes, action)
         if any(truncated.any() for _, _, truncated, _ in steps):
             final = np.stack([lane.final_obs for lane in lanes])
             final_values = model.value(torch.from_numpy(final)).numpy()
@@ -283,6 +284,26 @@ def collect_packed(model: PackedActorCritic, lanes: list[VectorCollector], gener
 
     return Rollout(per_seed(observations), per_seed(actions), per_seed(log_probs),
                          per_seed(advantages), per_seed(returns), per_seed(values), per_seed(valid))
+
+
+def _step_lanes(lanes: list[VectorCollector], action: torch.Tensor,
+                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Each lane's ``_step`` with its seed's actions (``action``: (S, envs, ...)). CartPole lanes step their
+    envs together (``envs.cartpole.step_together``: one step's numpy calls for every seed, where each
+    seed's own step cost them once per seed), and each lane then records its part; the same numbers as
+    stepping each alone (``tests/test_packed.py``, ``tests/test_cartpole.py``)."""
+    if len(lanes) > 1 and all(type(lane.envs) is FastCartPoleVectorEnv for lane in lanes):
+        envs = [cast(FastCartPoleVectorEnv, lane.envs) for lane in lanes]
+        stepped = step_together(envs, np.concatenate([lane.model.env_actions(action[s])
+                                                      for s, lane in enumerate(lanes)]))
+        if stepped is not None:
+            results, start = [], 0
+            for lane in lanes:
+                mine = slice(start, start + lane.n)
+                results.append(lane._stepped(*(x[mine] for x in stepped)))
+                start += lane.n
+            return results
+    return [lane._step(action[s]) for s, lane in enumerate(lanes)]
 
 
 def update_packed(model: PackedActorCritic, hp: Any, rollout: Rollout, clip: torch.Tensor, lr: torch.Tensor,
@@ -507,11 +528,6 @@ def evaluate_packed(model: PackedActorCritic, rows: list[int], evaluations: list
                                                                                         strict=True)]
 
 
-#: What makes two of Gymnasium's CartPole vector envs step alike (its physics, limits and reward).
-_CARTPOLE_SETTINGS = ("gravity", "masscart", "masspole", "length", "force_mag", "tau", "kinematics_integrator",
-                      "x_threshold", "theta_threshold_radians", "max_episode_steps", "_sutton_barto_reward")
-
-
 def merged_cartpole(vector_envs: list[gym.vector.VectorEnv]) -> gym.vector.VectorEnv | None:
     """The seeds' evaluation envs, just reset, as one CartPole vector env (``FastCartPoleVectorEnv``)
     holding all their states: one step of its elementwise physics moves every seed's envs, where stepping
@@ -528,7 +544,7 @@ def merged_cartpole(vector_envs: list[gym.vector.VectorEnv]) -> gym.vector.Vecto
     first = cast(CartPoleVectorEnv, vector_envs[0])
 
     def settings(env: Any) -> tuple[Any, ...]:
-        return tuple(getattr(env, name, None) for name in _CARTPOLE_SETTINGS)
+        return tuple(getattr(env, name, None) for name in CARTPOLE_SETTINGS)
 
     if any(settings(e) != settings(first) for e in vector_envs):
         return None

@@ -14,7 +14,7 @@ dtype) goes to the reference step.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
@@ -25,43 +25,101 @@ class FastCartPoleVectorEnv(CartPoleVectorEnv):
 
     def step(self, action: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         actions = np.asarray(action)
-        if (self.state is None or self.kinematics_integrator != "euler" or actions.shape != (self.num_envs,)
-                or actions.dtype.kind not in "iu" or (actions >> 1).any()):  # only 0 and 1 shift to 0
+        if not _fast_steps([self], actions):
             return super().step(action)
-        x, x_dot, theta, theta_dot = self.state
-        # The reference's sign(action - 0.5) * force_mag, for actions of 0 and 1.
-        force = np.where(actions == 1, self.force_mag, -self.force_mag)
-        costheta = np.cos(theta)
-        sintheta = np.sin(theta)
-        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
-        thetaacc = (self.gravity * sintheta - costheta * temp) / (
-            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
-        )
-        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
-        x = x + self.tau * x_dot
-        x_dot = x_dot + self.tau * xacc
-        theta = theta + self.tau * theta_dot
-        theta_dot = theta_dot + self.tau * thetaacc
-        self.state = np.stack((x, x_dot, theta, theta_dot))
-        # |x| > t is x < -t or x > t (negation is exact; NaN passes neither).
-        terminated = (np.abs(x) > self.x_threshold) | (np.abs(theta) > self.theta_threshold_radians)
-        self.steps += 1
-        truncated = self.steps >= self.max_episode_steps
-        if self._sutton_barto_reward:
-            reward = -np.array(terminated, dtype=np.float32)
+        obs, reward, terminated, truncated = _step_all([self], actions)
+        return obs, reward, terminated, truncated, {}
+
+
+#: What makes two CartPole vector envs step alike: their physics, limits and reward.
+SETTINGS = ("gravity", "masscart", "masspole", "length", "force_mag", "tau", "kinematics_integrator",
+            "x_threshold", "theta_threshold_radians", "max_episode_steps", "_sutton_barto_reward")
+
+
+def _settings(env: Any) -> tuple[Any, ...]:
+    return tuple(getattr(env, name, None) for name in SETTINGS)
+
+
+def _fast_steps(envs: list[FastCartPoleVectorEnv], actions: np.ndarray) -> bool:
+    """Whether ``_step_all`` covers this step: Euler integration, every env reset, one action of 0 or 1
+    (integers) per sub-env, and (for several envs) the same settings."""
+    first = envs[0]
+    return (first.kinematics_integrator == "euler" and all(env.state is not None for env in envs)
+            and actions.shape == (sum(env.num_envs for env in envs),) and actions.dtype.kind in "iu"
+            and not (actions >> 1).any()  # only 0 and 1 shift to 0
+            and (len(envs) == 1 or all(_settings(env) == _settings(first) for env in envs[1:])))
+
+
+def step_together(envs: list[FastCartPoleVectorEnv], actions: np.ndarray,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """One ``step`` of each env in ``envs``, as one step of their sub-envs side by side (``actions``: the
+    first env's actions, then the second's, ...); returns (observations, rewards, terminated, truncated)
+    of them all in that order, or None (having stepped nothing) where ``_fast_steps`` does not cover it.
+    Each env ends as its own ``step`` would leave it, bit for bit: the physics is elementwise, and each
+    env's autoresets draw from its own random stream, in its order (``tests/test_cartpole.py``). A pack of
+    seeds steps its training envs so (agents/packed.py): one step's numpy calls for all of them."""
+    if not envs or any(type(env) is not FastCartPoleVectorEnv for env in envs) or not _fast_steps(envs, actions):
+        return None
+    return _step_all(envs, actions)
+
+
+def _step_all(envs: list[FastCartPoleVectorEnv], actions: np.ndarray,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The step of ``FastCartPoleVectorEnv`` (one env) and of ``step_together`` (several)."""
+    env = envs[0]  # the settings, which every env shares
+    one = len(envs) == 1
+    # (Gymnasium types ``state`` as None: it is None only before a reset, which _fast_steps refuses.)
+    state = cast(np.ndarray, env.state) if one else np.concatenate([cast(np.ndarray, e.state) for e in envs], axis=1)
+    x, x_dot, theta, theta_dot = state
+    # The reference's sign(action - 0.5) * force_mag, for actions of 0 and 1.
+    force = np.where(actions == 1, env.force_mag, -env.force_mag)
+    costheta = np.cos(theta)
+    sintheta = np.sin(theta)
+    temp = (force + env.polemass_length * np.square(theta_dot) * sintheta) / env.total_mass
+    thetaacc = (env.gravity * sintheta - costheta * temp) / (
+        env.length * (4.0 / 3.0 - env.masspole * np.square(costheta) / env.total_mass)
+    )
+    xacc = temp - env.polemass_length * thetaacc * costheta / env.total_mass
+    x = x + env.tau * x_dot
+    x_dot = x_dot + env.tau * xacc
+    theta = theta + env.tau * theta_dot
+    theta_dot = theta_dot + env.tau * thetaacc
+    state = np.stack((x, x_dot, theta, theta_dot))
+    # |x| > t is x < -t or x > t (negation is exact; NaN passes neither).
+    terminated = (np.abs(x) > env.x_threshold) | (np.abs(theta) > env.theta_threshold_radians)
+    steps = env.steps if one else np.concatenate([e.steps for e in envs])
+    steps += 1
+    truncated = steps >= env.max_episode_steps
+    if env._sutton_barto_reward:
+        reward = -np.array(terminated, dtype=np.float32)
+    else:
+        reward = np.ones(len(actions), dtype=np.float32)
+    done = env.prev_done if one else np.concatenate([e.prev_done for e in envs])
+    # the sub-envs whose episode ended on the last step start a new one now
+    if done.any():
+        keep = np.logical_not(done)
+        start = 0
+        for e in envs:  # each from its own random stream
+            mine = done[start:start + e.num_envs]
+            if mine.any():
+                state[:, start:start + e.num_envs][:, mine] = e.np_random.uniform(
+                    low=e.low, high=e.high, size=(4, int(np.count_nonzero(mine))))
+            start += e.num_envs
+        steps *= keep
+        if env._sutton_barto_reward:
+            reward[done] = 0.0
         else:
-            reward = np.ones(self.num_envs, dtype=np.float32)
-        done = self.prev_done  # the sub-envs whose episode ended on the last step start a new one now
-        if done.any():
-            keep = np.logical_not(done)
-            self.state[:, done] = self.np_random.uniform(low=self.low, high=self.high,
-                                                         size=(4, int(np.count_nonzero(done))))
-            self.steps *= keep
-            if self._sutton_barto_reward:
-                reward[done] = 0.0
-            else:
-                reward = keep.astype(np.float32)  # 1, or (+)0 where it resets
-            terminated &= keep
-            truncated &= keep
-        self.prev_done = terminated | truncated
-        return self.state.T.astype(np.float32), reward, terminated, truncated, {}
+            reward = keep.astype(np.float32)  # 1, or (+)0 where it resets
+        terminated &= keep
+        truncated &= keep
+    prev_done = terminated | truncated
+    if one:
+        env.state, env.steps, env.prev_done = state, steps, prev_done  # type: ignore[assignment]
+    else:
+        start = 0
+        for e in envs:
+            end = start + e.num_envs
+            e.state = state[:, start:end]  # type: ignore[assignment]
+            e.steps, e.prev_done = steps[start:end], prev_done[start:end]
+            start = end
+    return state.T.astype(np.float32), reward, terminated, truncated
