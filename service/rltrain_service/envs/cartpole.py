@@ -9,7 +9,8 @@ numbers bit for bit with fewer calls: it checks the actions with one integer shi
 runs the autoreset only on a step that has one to do, and masks with in-place ``&=`` rather than
 boolean indexing (``tests/test_cartpole.py`` steps both side by side, through resets and time limits,
 and compares every array's bytes). Anything it does not cover (another integrator, actions of another
-dtype) goes to the reference step.
+dtype) goes to the reference step. ``step_together`` runs the same step for several such envs at once,
+as one array of all their sub-envs (a pack of seeds' training envs: agents/packed.py).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ class FastCartPoleVectorEnv(CartPoleVectorEnv):
 
     def step(self, action: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         actions = np.asarray(action)
-        if not _fast_steps([self], actions):
+        if not _fast_step_covers(self, actions, self.num_envs):
             return super().step(action)
         obs, reward, terminated, truncated = _step_all([self], actions)
         return obs, reward, terminated, truncated, {}
@@ -40,25 +41,25 @@ def _settings(env: Any) -> tuple[Any, ...]:
     return tuple(getattr(env, name, None) for name in SETTINGS)
 
 
-def _fast_steps(envs: list[FastCartPoleVectorEnv], actions: np.ndarray) -> bool:
-    """Whether ``_step_all`` covers this step: Euler integration, every env reset, one action of 0 or 1
-    (integers) per sub-env, and (for several envs) the same settings."""
-    first = envs[0]
-    return (first.kinematics_integrator == "euler" and all(env.state is not None for env in envs)
-            and actions.shape == (sum(env.num_envs for env in envs),) and actions.dtype.kind in "iu"
-            and not (actions >> 1).any()  # only 0 and 1 shift to 0
-            and (len(envs) == 1 or all(_settings(env) == _settings(first) for env in envs[1:])))
+def _fast_step_covers(env: CartPoleVectorEnv, actions: np.ndarray, n: int) -> bool:
+    """Whether ``_step_all`` covers a step of ``env`` (reset, Euler integration) with ``actions``: ``n``
+    integers of 0 or 1."""
+    return (env.state is not None and env.kinematics_integrator == "euler" and actions.shape == (n,)
+            and actions.dtype.kind in "iu" and not (actions >> 1).any())  # only 0 and 1 shift to 0
 
 
 def step_together(envs: list[FastCartPoleVectorEnv], actions: np.ndarray,
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """One ``step`` of each env in ``envs``, as one step of their sub-envs side by side (``actions``: the
     first env's actions, then the second's, ...); returns (observations, rewards, terminated, truncated)
-    of them all in that order, or None (having stepped nothing) where ``_fast_steps`` does not cover it.
+    of them all in that order, or None (having stepped nothing) unless they are all reset
+    ``FastCartPoleVectorEnv``s of the same settings that ``step`` would step fast with these actions.
     Each env ends as its own ``step`` would leave it, bit for bit: the physics is elementwise, and each
     env's autoresets draw from its own random stream, in its order (``tests/test_cartpole.py``). A pack of
     seeds steps its training envs so (agents/packed.py): one step's numpy calls for all of them."""
-    if not envs or any(type(env) is not FastCartPoleVectorEnv for env in envs) or not _fast_steps(envs, actions):
+    if (not envs or any(type(env) is not FastCartPoleVectorEnv or env.state is None for env in envs)
+            or any(_settings(env) != _settings(envs[0]) for env in envs[1:])
+            or not _fast_step_covers(envs[0], actions, sum(env.num_envs for env in envs))):
         return None
     return _step_all(envs, actions)
 
@@ -68,7 +69,7 @@ def _step_all(envs: list[FastCartPoleVectorEnv], actions: np.ndarray,
     """The step of ``FastCartPoleVectorEnv`` (one env) and of ``step_together`` (several)."""
     env = envs[0]  # the settings, which every env shares
     one = len(envs) == 1
-    # (Gymnasium types ``state`` as None: it is None only before a reset, which _fast_steps refuses.)
+    # (Gymnasium types ``state`` as None: it is None only before a reset, which both callers refuse.)
     state = cast(np.ndarray, env.state) if one else np.concatenate([cast(np.ndarray, e.state) for e in envs], axis=1)
     x, x_dot, theta, theta_dot = state
     # The reference's sign(action - 0.5) * force_mag, for actions of 0 and 1.
