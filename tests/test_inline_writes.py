@@ -389,6 +389,43 @@ def test_waiting_writes_give_up_after_the_lock_timeout_and_a_gone_caller_writes_
         db.dispose()
 
 
+class _Abort(BaseException):
+    """Not an Exception: what a write should never raise, and the queue must survive."""
+
+
+def test_a_write_that_raises_past_exception_leaves_no_caller_waiting(tmp_path):
+    """A queued write raises what is not an Exception: the task that ran the shared transaction ends, and
+    every caller in it, and behind it, gets an answer (cancelled) instead of waiting for ever; nothing of
+    that transaction is stored, and the next write lands."""
+    url, db, _ = _signalled_sqlite_db(tmp_path)
+    holder = _hold_write_lock(url)
+    request, resolved = _request(tmp_path)
+
+    def aborted() -> None:
+        store.create_job(db, request, resolved, owner="frank")
+        raise _Abort
+
+    async def scenario() -> tuple[list[bool], str]:
+        tasks = [asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin")),
+                 asyncio.create_task(write_in_loop(db, aborted)),
+                 asyncio.create_task(write_in_loop(db, store.create_job, db, request, resolved, owner="erin"))]
+        await _until_waiting(tasks)
+        holder.rollback()
+        done, _ = await asyncio.wait(tasks, timeout=5)
+        assert len(done) == 3, "a caller was left waiting"
+        job, _ = await write_in_loop(db, store.create_job, db, request, resolved, owner="erin")
+        return [task.cancelled() for task in tasks], job.id
+
+    try:
+        cancelled, later = asyncio.run(scenario())
+        assert cancelled == [True, True, True]
+        with db.read() as session:
+            assert session.scalars(select(Job.id)).all() == [later]
+    finally:
+        holder.close()
+        db.dispose()
+
+
 def test_a_refused_commit_of_a_shared_transaction_fails_every_write_in_it(tmp_path):
     """Three writes wait together and their one commit is refused (a full disk): each caller gets that
     error, none of their rows is stored, and with the fault gone the next write lands."""

@@ -142,6 +142,7 @@ class _LoopWrites:
 
     async def _try_until_done(self) -> None:
         delay, longest = WRITE_RETRY_DELAYS
+        batch: list[_Waiting] = []
         try:
             while self.queue:
                 await asyncio.sleep(delay)
@@ -155,11 +156,16 @@ class _LoopWrites:
                     self.queue.extendleft(reversed(batch))
                     delay = min(delay * 1.5, longest)
                     continue
+                batch = []
                 delay = WRITE_RETRY_DELAYS[0]
         finally:
+            # Only when this task is cancelled (its loop closing) or a write raised what is not an
+            # Exception: no caller is left waiting for an answer that will not come.
             self.trier = None
-            while self.queue:  # only when this task is cancelled (its loop closing)
-                self.queue.popleft().done.cancel()
+            for waiting in (*batch, *self.queue):
+                if not waiting.done.done():
+                    waiting.done.cancel()
+            self.queue.clear()
 
     def _give_up_expired(self) -> None:
         now = time.monotonic()
