@@ -80,7 +80,9 @@ async def write_in_loop(db: Database, write: Callable[P, T], *args: P.args, **kw
     and failing as a plain write does ("database is locked", a transient fault) when the lock stays taken
     for the database's lock timeout; on PostgreSQL on the loop's asynchronous connections
     (``Database.run_in_loop``). ``write`` must be short (a few rows): on SQLite nothing else in the API
-    runs meanwhile, and it may share its transaction with the other writes that waited with it."""
+    runs meanwhile, and it may share its transaction with the other writes that waited with it: what it
+    reads must go through its ``db.write()`` session (which sees what those wrote before it), not
+    ``db.read()`` (another connection, which sees only what is committed)."""
     if db.runs_in_loop:
         return await db.run_in_loop(functools.partial(_in_one_transaction, db, write, *args, **kwargs))
     if not db.reads_inline:
