@@ -60,8 +60,7 @@ from rltrain_service.agents.base import TrainingContext
 from rltrain_service.agents.common import encode_observations
 from rltrain_service.agents.onpolicy import Rollout, VectorCollector, bootstrap_truncated, compute_gae
 from rltrain_service.agents.ppo import PPO, MinibatchTerms, approx_kl, loss_gradients, update_stats
-from rltrain_service.envs.cartpole import SETTINGS as CARTPOLE_SETTINGS
-from rltrain_service.envs.cartpole import FastCartPoleVectorEnv, step_together
+from rltrain_service.envs.cartpole import FastCartPoleVectorEnv, settings, step_together
 from rltrain_service.envs.catalog import make_vec_env
 
 #: The agents whose seeds can be packed.
@@ -542,10 +541,6 @@ def merged_cartpole(vector_envs: list[gym.vector.VectorEnv]) -> gym.vector.Vecto
     if len(vector_envs) < 2 or any(type(e) not in (CartPoleVectorEnv, FastCartPoleVectorEnv) for e in vector_envs):
         return None
     first = cast(CartPoleVectorEnv, vector_envs[0])
-
-    def settings(env: Any) -> tuple[Any, ...]:
-        return tuple(getattr(env, name, None) for name in CARTPOLE_SETTINGS)
-
     if any(settings(e) != settings(first) for e in vector_envs):
         return None
     merged = FastCartPoleVectorEnv(num_envs=sum(e.num_envs for e in vector_envs),

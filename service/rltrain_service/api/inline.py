@@ -112,7 +112,7 @@ class _LoopWrites:
     (its commit refused) every write in it gets that error, and none of it is committed.
     """
 
-    _by_loop: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, dict[int, _LoopWrites]] = \
+    _by_loop: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, dict[Database, _LoopWrites]] = \
         weakref.WeakKeyDictionary()
 
     def __init__(self, db: Database) -> None:
@@ -123,10 +123,9 @@ class _LoopWrites:
     @classmethod
     def of(cls, db: Database) -> _LoopWrites:
         per_db = cls._by_loop.setdefault(asyncio.get_running_loop(), {})
-        writes = per_db.get(id(db))
-        if writes is None or writes.db is not db:
-            writes = per_db[id(db)] = cls(db)
-        return writes
+        if db not in per_db:
+            per_db[db] = cls(db)
+        return per_db[db]
 
     async def run(self, write: Callable[[], T]) -> T:
         if not self.queue:

@@ -33,12 +33,13 @@ class FastCartPoleVectorEnv(CartPoleVectorEnv):
 
 
 #: What makes two CartPole vector envs step alike: their physics, limits and reward.
-SETTINGS = ("gravity", "masscart", "masspole", "length", "force_mag", "tau", "kinematics_integrator",
-            "x_threshold", "theta_threshold_radians", "max_episode_steps", "_sutton_barto_reward")
+_SETTINGS = ("gravity", "masscart", "masspole", "length", "force_mag", "tau", "kinematics_integrator",
+             "x_threshold", "theta_threshold_radians", "max_episode_steps", "_sutton_barto_reward")
 
 
-def _settings(env: Any) -> tuple[Any, ...]:
-    return tuple(getattr(env, name, None) for name in SETTINGS)
+def settings(env: Any) -> tuple[Any, ...]:
+    """``env``'s values of what makes CartPole vector envs step alike (None for those it lacks)."""
+    return tuple(getattr(env, name, None) for name in _SETTINGS)
 
 
 def _fast_step_covers(env: CartPoleVectorEnv, actions: np.ndarray, n: int) -> bool:
@@ -58,7 +59,7 @@ def step_together(envs: list[FastCartPoleVectorEnv], actions: np.ndarray,
     env's autoresets draw from its own random stream, in its order (``tests/test_cartpole.py``). A pack of
     seeds steps its training envs so (agents/packed.py): one step's numpy calls for all of them."""
     if (not envs or any(type(env) is not FastCartPoleVectorEnv or env.state is None for env in envs)
-            or any(_settings(env) != _settings(envs[0]) for env in envs[1:])
+            or any(settings(env) != settings(envs[0]) for env in envs[1:])
             or not _fast_step_covers(envs[0], actions, sum(env.num_envs for env in envs))):
         return None
     return _step_all(envs, actions)
