@@ -6,7 +6,7 @@ workers: once as 8 separate jobs (``pack`` 1), once packed (``pack`` 4: two pack
 worker). The clock runs from the submit until every seed's job has ended; the runs alternate, so both
 sides see the same machine.
 
-    python -m bench.packed [--repeats 3] [--seeds 8] [--pack 4] [--workers 2] [--timeline]
+    python -m bench.packed [--repeats 3] [--seeds 8] [--first-seed 0] [--pack 4] [--workers 2] [--timeline]
     python -m bench.packed --in-process   # training alone, no service, no evaluation: S solo runs vs S packed
 """
 
@@ -23,7 +23,7 @@ EVAL_EVERY = 2500
 EVAL_EPISODES = 20
 
 
-def group_wall(client, seeds: int, pack: int, timeline: bool = False,
+def group_wall(client, seeds: int, pack: int, timeline: bool = False, first_seed: int = 0,
                ) -> tuple[float, dict[str, int], list[float | None]]:
     """Seconds from submit until every job of the group ended; the status counts; each seed's best eval.
     With ``timeline``, prints each seed's job: when it started and ended (seconds from the submit, by the
@@ -31,7 +31,8 @@ def group_wall(client, seeds: int, pack: int, timeline: bool = False,
     submitted, started = time.time(), time.perf_counter()
     group = client.submit_group(
         agent="ppo", env="CartPole-v1", total_timesteps=100_000, stop_on_eval_return=475.0,
-        eval={"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES}, n_seeds=seeds, pack=pack)
+        eval={"every_timesteps": EVAL_EVERY, "episodes": EVAL_EPISODES},
+        seeds=list(range(first_seed, first_seed + seeds)), pack=pack)
     done = client.wait_group(group.id, timeout=1800, poll_interval=0.1)
     wall = time.perf_counter() - started
     best = [seed.best_eval_return for seed in done.final.seeds] if done.final else []
@@ -75,6 +76,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--pack", type=int, default=4)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="the group's seeds are first-seed .. first-seed + seeds - 1 (default 0)")
     parser.add_argument("--in-process", action="store_true", help="Only the in-process training comparison.")
     parser.add_argument("--timeline", action="store_true",
                         help="print each seed's job start, end and steps after every run")
@@ -89,13 +92,14 @@ def main() -> None:
     with running_service(workers=args.workers) as service, Client(service.url, api_key=KEY) as client:
         for repeat in range(args.repeats):
             for pack in (1, args.pack) if repeat % 2 == 0 else (args.pack, 1):
-                wall, status, best = group_wall(client, args.seeds, pack, args.timeline)
+                wall, status, best = group_wall(client, args.seeds, pack, args.timeline, args.first_seed)
                 walls[pack].append(wall)
                 solved = sum(1 for b in best if b is not None and b >= 475.0)
                 print(f"repeat {repeat}: pack {pack}: {wall:.2f} s, {status}, {solved}/{args.seeds} seeds solved")
     separate, packed = statistics.median(walls[1]), statistics.median(walls[args.pack])
     print(f"machine: {machine()}")
-    print(f"{args.seeds} PPO CartPole-v1 seeds through the service, {args.workers} workers, to every seed solved "
+    print(f"{args.seeds} PPO CartPole-v1 seeds ({args.first_seed}-{args.first_seed + args.seeds - 1}) through the "
+          f"service, {args.workers} workers, to every seed solved "
           f"(or 100k steps): separate jobs median {separate:.2f} s {sorted(round(w, 2) for w in walls[1])}; "
           f"pack {args.pack}: median {packed:.2f} s {sorted(round(w, 2) for w in walls[args.pack])}; "
           f"ratio packed / separate {packed / separate:.2f} (target <= 0.5)")
