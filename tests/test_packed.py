@@ -349,6 +349,52 @@ def test_a_seed_that_finishes_makes_room_for_the_next_one():
     assert hooks[2].returns() and hooks[2].checkpoints[-1][0] == "final"
 
 
+def test_seeds_leaving_together_share_their_final_evaluation(monkeypatch):
+    """Seeds that end unsolved in the same round (their budget spent) are evaluated once more at their
+    end, as alone (``TrainingRun.finish``): all of them in one packed evaluation, not each on the solo
+    path, with the same numbers. The same pack with that sharing turned off records the same metrics
+    and checkpoints, bit for bit."""
+    import rltrain_service.agents.packed as packed_module
+
+    specs = [spec(seed, total_timesteps=2048, eval=EvalConfig(every_timesteps=1000, episodes=3)) for seed in (0, 1, 2)]
+    solo_evaluations: list[int] = []
+    solo_evaluate = TrainingRun._evaluate
+
+    def counted(run):
+        solo_evaluations.append(run.config.seed)
+        return solo_evaluate(run)
+
+    monkeypatch.setattr(TrainingRun, "_evaluate", counted)
+
+    def train() -> tuple[list[Recorder], dict[int, object]]:
+        hooks = [Recorder() for _ in specs]
+        results: dict[int, object] = {}
+        run_packed_training(specs, hooks, [None] * len(specs), lambda i, result: results.update({i: result}))
+        return hooks, results
+
+    shared, shared_results = train()
+    # Every seed's last evaluation ran in the pack: none on the solo path.
+    assert solo_evaluations == []
+    ends = {result.timesteps for result in shared_results.values()}
+    assert len(ends) == 3 and min(ends) >= 2048  # each its own count (autoresets are not steps), one round
+    for h, result in zip(shared, (shared_results[i] for i in range(3)), strict=True):
+        evals = [(t, v) for kind, t, v in h.metrics if kind == "eval"]
+        assert evals[-1][0] == result.timesteps and h.checkpoints[-1][0] == "final"
+
+    monkeypatch.setattr(packed_module, "_run_final_evaluations", lambda *args: None)
+    alone, _ = train()
+    assert sorted(solo_evaluations) == [0, 1, 2]
+    for mine, theirs in zip(shared, alone, strict=True):
+        strip = [[(kind, t, {k: v for k, v in values.items() if k != "eval_seconds" and k != "steps_per_second"})
+                  for kind, t, values in h.metrics] for h in (mine, theirs)]
+        assert strip[0] == strip[1]
+        for (kind, tensors, metadata), (other_kind, other_tensors, other_metadata) in zip(
+                mine.checkpoints, theirs.checkpoints, strict=True):
+            assert kind == other_kind and metadata["context"] == other_metadata["context"]
+            for name, value in tensors.items():
+                assert np.array_equal(value, other_tensors[name]), name
+
+
 def test_a_pack_of_one_trains_as_alone_bit_for_bit():
     config = spec(3, total_timesteps=4000, eval=EvalConfig(every_timesteps=2000, episodes=3))
     alone, packed = Recorder(), Recorder()

@@ -356,6 +356,21 @@ class TrainingContext:
         mean, std, length = self._evaluate()
         self.record_evaluation(mean, std, length, time.perf_counter() - started, self.timesteps, self.episodes)
 
+    @property
+    def final_evaluation_due(self) -> bool:
+        """Whether the run's end (``TrainingRun.finish``) evaluates it once more: it was not stopped, it
+        evaluates periodically, it is not solved (a solved run stopped learning at the evaluation that
+        solved it, and the same policy gives the same numbers), and it has not been evaluated at this
+        timestep yet."""
+        return (not self.stop_requested and bool(self.config.eval.every_timesteps) and not self.solved
+                and self._evaluated_at != self.timesteps)
+
+    def record_evaluation_now(self, mean: float, std: float, length: float, duration: float) -> None:
+        """``evaluate`` for an evaluation of the current policy that ran elsewhere (a pack's, of several
+        seeds at once): recorded at this timestep, and not run again here."""
+        self._evaluated_at = self.timesteps
+        self.record_evaluation(mean, std, length, duration, self.timesteps, self.episodes)
+
     def record_evaluation(self, mean: float, std: float, length: float, duration: float, timestep: int,
                           episode: int) -> None:
         """The outcome of an evaluation of the policy as it was at ``timestep``: its metric, a ``best``

@@ -568,7 +568,8 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
     Periodic evaluations that fall due during a rollout run after it, every such seed's together
     (``evaluate_packed``), before the update: the policy has not changed meanwhile, so each gives the
     numbers it would have given at its timestep, where its metric is recorded. (Its ``best``
-    checkpoint holds the counters of the end of that rollout, with the same weights.)"""
+    checkpoint holds the counters of the end of that rollout, with the same weights.) The seeds that end
+    unsolved in the same round get their last evaluation together too (``_run_final_evaluations``)."""
     hp = agents[0].hp
     positions = itertools.count()  # each seed's position: the order it was given in
 
@@ -600,10 +601,11 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
             stay = [k for k, ctx in enumerate(ctxs) if not ctx.done]
             if len(stay) == len(lanes):
                 continue
+            _run_final_evaluations(model, lanes, ctxs, [k for k in range(len(lanes)) if k not in stay])
             for k, current in enumerate(lanes):
                 if k not in stay:
                     current.collector.envs.close()
-                    ctxs[k].defer_evaluations = False  # its final evaluation runs at once
+                    ctxs[k].defer_evaluations = False  # its final evaluation, unless run with the others', runs at once
                     on_done(current.position)
             freed = len(lanes) - len(stay)
             lanes = [lanes[k] for k in stay]
@@ -666,16 +668,37 @@ def go_on_alone(agent: PPO, collector: VectorCollector, sampling: torch.Generato
     agent.train_from(ctx, collector, shuffling)
 
 
+def _evaluate_together(model: PackedActorCritic, lanes: list[_Lane], rows: list[int],
+                       ) -> tuple[list[tuple[float, float, float]], float]:
+    """``evaluate_packed`` of the seeds at ``rows``, and each one's share of its seconds."""
+    started = time.perf_counter()
+    outcomes = evaluate_packed(model, rows, [lanes[k].evaluation for k in rows])
+    return outcomes, (time.perf_counter() - started) / len(rows)
+
+
 def _run_pending_evaluations(model: PackedActorCritic, lanes: list[_Lane], ctxs: list[TrainingContext]) -> None:
     due = [k for k, ctx in enumerate(ctxs) if ctx.pending_evaluation is not None]
     if not due:
         return
-    started = time.perf_counter()
-    outcomes = evaluate_packed(model, due, [lanes[k].evaluation for k in due])
-    duration = (time.perf_counter() - started) / len(due)  # each seed's share of the time
+    outcomes, duration = _evaluate_together(model, lanes, due)
     for k, (mean, std, length) in zip(due, outcomes, strict=True):
         ctx = ctxs[k]
         assert ctx.pending_evaluation is not None
         timestep, episode = ctx.pending_evaluation
         ctx.pending_evaluation = None
         ctx.record_evaluation(mean, std, length, duration, timestep, episode)
+
+
+def _run_final_evaluations(model: PackedActorCritic, lanes: list[_Lane], ctxs: list[TrainingContext],
+                           leaving: list[int]) -> None:
+    """The last evaluation of the seeds at ``leaving`` that end now unsolved (``final_evaluation_due``:
+    their budget spent), all in one packed evaluation, where each one's ``finish`` would run its own on the
+    solo path one after another: the same numbers (a packed evaluation is each seed's solo one, bit for
+    bit), recorded as each one's evaluation at its end, which ``finish`` then does not run again. A
+    seed leaving alone keeps its own."""
+    due = [k for k in leaving if ctxs[k].final_evaluation_due]
+    if len(due) < 2:
+        return
+    outcomes, duration = _evaluate_together(model, lanes, due)
+    for k, (mean, std, length) in zip(due, outcomes, strict=True):
+        ctxs[k].record_evaluation_now(mean, std, length, duration)

@@ -126,7 +126,7 @@ class TrainingRun:
         if ctx.stop_requested and self.hooks.checkpoint_before_stop():
             self._save("periodic", None)
         if not ctx.stop_requested:
-            if self.config.eval.every_timesteps and not ctx.solved:
+            if ctx.final_evaluation_due:
                 ctx.evaluate()
             self._save("final", ctx.last_eval_return)
         self.hooks.progress(ctx.timesteps, ctx.episodes)
