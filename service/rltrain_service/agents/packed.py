@@ -599,19 +599,19 @@ def learn_packed(agents: list[PPO], contexts: list[TrainingContext], evaluations
             else:
                 _packed_round(model, lanes, ctxs)
             stay = [k for k, ctx in enumerate(ctxs) if not ctx.done]
-            if len(stay) == len(lanes):
+            leaving = [k for k, ctx in enumerate(ctxs) if ctx.done]
+            if not leaving:
                 continue
-            _run_final_evaluations(model, lanes, ctxs, [k for k in range(len(lanes)) if k not in stay])
-            for k, current in enumerate(lanes):
-                if k not in stay:
-                    current.collector.envs.close()
-                    ctxs[k].defer_evaluations = False  # its final evaluation, unless run with the others', runs at once
-                    on_done(current.position)
-            freed = len(lanes) - len(stay)
+            _run_final_evaluations(model, lanes, ctxs, leaving)
+            for k in leaving:
+                lanes[k].collector.envs.close()
+                ctxs[k].defer_evaluations = False  # a final evaluation not run with the others' runs at once
+                on_done(lanes[k].position)
             lanes = [lanes[k] for k in stay]
             if stay:
                 model.keep(stay)
-            joining = [made for made in (lane(*given) for given in (refill(freed) if refill else [])) if made]
+            more = refill(len(leaving)) if refill else []
+            joining = [made for made in (lane(*given) for given in more) if made]
             if joining:
                 if lanes:
                     model.add([j.agent for j in joining])
