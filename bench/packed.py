@@ -7,7 +7,8 @@ worker). The clock runs from the submit until every seed's job has ended; the ru
 sides see the same machine.
 
     python -m bench.packed [--repeats 3] [--seeds 8] [--first-seed 0] [--pack 4] [--workers 2] [--timeline]
-    python -m bench.packed --in-process   # training alone, no service, no evaluation: S solo runs vs S packed
+    python -m bench.packed --in-process [--repeats 3]   # training alone, no service, no evaluation: S solo runs
+                                                        # vs S packed, alternated
 """
 
 from __future__ import annotations
@@ -49,25 +50,52 @@ def group_wall(client, seeds: int, pack: int, timeline: bool = False, first_seed
     return wall, done.status, best
 
 
-def in_process(sizes: tuple[int, ...] = (2, 4, 8), steps: int = 20_000) -> None:
-    """S seeds trained one after another against the same S packed, in this process, without evaluations:
-    what the batched model itself saves."""
-    from bench.agents import _spec
+def in_process(sizes: tuple[int, ...] = (2, 4, 8), steps: int = 10_000, repeats: int = 3) -> None:
+    """S seeds trained one after another against the same S packed, in this process, without evaluations
+    and with one budget (every seed stays in the pack to the end): what the batched model itself saves, the
+    best a pack of S can do. The two sides alternate (solo first on even repeats, packed first on odd
+    ones), so a drift of the machine's speed falls on both."""
+    from bench.agents import _spec, torch_single_thread
     from rltrain_service.agents.base import NullHooks
-    from rltrain_service.agents.trainer import run_packed_training, run_training
+    from rltrain_service.agents.trainer import run_training
 
+    torch_single_thread()  # as a worker trains (``settings.torch_threads``), and as ``machine()`` says
     run_training(_spec("ppo", "CartPole-v1", 0, None, 1, total_timesteps=2000), NullHooks())  # warm-up
     for size in sizes:
         specs = [_spec("ppo", "CartPole-v1", seed, None, 1, total_timesteps=steps) for seed in range(size)]
-        started = time.perf_counter()
-        for spec in specs:
-            run_training(spec, NullHooks())
-        solo = time.perf_counter() - started
-        started = time.perf_counter()
-        run_packed_training(specs, [NullHooks() for _ in specs], [None] * size, lambda i, result: None)
-        packed = time.perf_counter() - started
-        print(f"{size} seeds x {steps:,} steps, no evaluation: one after another {solo:.2f} s, packed {packed:.2f} s, "
-              f"ratio {packed / solo:.2f}")
+        pairs = []
+        for repeat in range(repeats):
+            if repeat % 2 == 0:
+                alone = _one_after_another(specs)
+                pairs.append((alone, _packed(specs)))
+            else:
+                together = _packed(specs)
+                pairs.append((_one_after_another(specs), together))
+        ratios = [together / alone for alone, together in pairs]
+        print(f"{size} seeds x {steps:,} steps, no evaluation: one after another "
+              f"{', '.join(f'{a:.2f}' for a, _ in pairs)} s; packed {', '.join(f'{p:.2f}' for _, p in pairs)} s; "
+              f"ratio {', '.join(f'{r:.2f}' for r in ratios)} (median {statistics.median(ratios):.2f})")
+
+
+def _one_after_another(specs: list) -> float:
+    """Seconds to train each spec alone, one after another."""
+    from rltrain_service.agents.base import NullHooks
+    from rltrain_service.agents.trainer import run_training
+
+    started = time.perf_counter()
+    for spec in specs:
+        run_training(spec, NullHooks())
+    return time.perf_counter() - started
+
+
+def _packed(specs: list) -> float:
+    """Seconds to train the specs as one pack."""
+    from rltrain_service.agents.base import NullHooks
+    from rltrain_service.agents.trainer import run_packed_training
+
+    started = time.perf_counter()
+    run_packed_training(specs, [NullHooks() for _ in specs], [None] * len(specs), lambda i, result: None)
+    return time.perf_counter() - started
 
 
 def main() -> None:
@@ -84,7 +112,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.in_process:
         print(f"machine: {machine()}")
-        in_process()
+        in_process(repeats=args.repeats)
         return
     from rltrain import Client
 
