@@ -354,7 +354,7 @@ class TrainingContext:
         self._evaluated_at = self.timesteps
         started = time.perf_counter()
         mean, std, length = self._evaluate()
-        self.record_evaluation(mean, std, length, time.perf_counter() - started, self.timesteps, self.episodes)
+        self.record_evaluation_now(mean, std, length, time.perf_counter() - started)
 
     @property
     def final_evaluation_due(self) -> bool:
@@ -366,8 +366,8 @@ class TrainingContext:
                 and self._evaluated_at != self.timesteps)
 
     def record_evaluation_now(self, mean: float, std: float, length: float, duration: float) -> None:
-        """``evaluate`` for an evaluation of the current policy that ran elsewhere (a pack's, of several
-        seeds at once): recorded at this timestep, and not run again here."""
+        """An evaluation of the current policy (``evaluate``'s, or one that ran elsewhere: a pack's, of
+        several seeds at once): recorded at this timestep, which is not evaluated again."""
         self._evaluated_at = self.timesteps
         self.record_evaluation(mean, std, length, duration, self.timesteps, self.episodes)
 
